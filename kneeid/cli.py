@@ -175,6 +175,11 @@ def main(argv=None):
     except (RecordingError, FileExistsError, FileNotFoundError) as e:
         print(f"kneeid {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except SystemExit as e:
+        if isinstance(e.code, str):  # a user error raised as SystemExit("message")
+            print(f"kneeid {args.command}: error: {e.code.removeprefix(f'kneeid {args.command}: ')}", file=sys.stderr)
+            return 2
+        raise
     except KeyboardInterrupt:
         print(f"kneeid {args.command}: interrupted", file=sys.stderr)
         return 130

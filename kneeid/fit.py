@@ -435,8 +435,8 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
         names = param.names() + lmz.local_names
         full, history, it, converged, _ = lmz.run(full, max_steps, log, checkpoint, names, history, it, lam)
         theta = full[:P]
-        failures = solve_report(param, base, batches, settings, theta)
         f, A, g = lmz.normal_equations(full)
+        failures = lmz.failures
         stderr, undetermined = _stderr_from_normal(A[:P, :P], 2 * f, n_res, param.names())
         return FitResult(param.unpack(theta, base), np.asarray(theta), param.names(), history, it, converged,
                          time.time() - t_start, failures, stderr, undetermined,
@@ -530,7 +530,8 @@ def _window_residual(param, base, conf, settings, sigmas, names, P):
         c = param.unpack(theta_ext[:P], base)
         init = inputs.initial.at[:n_loc].add(scale * theta_ext[local])
         sim = c.simulate(conf, eqx.tree_at(lambda i: i.initial, inputs, init), settings)
-        return jnp.concatenate([jnp.where(mask, (sim.signals[k] - targets[k]) / sigmas[k], 0.0) for k in names])
+        res = jnp.concatenate([jnp.where(mask, (sim.signals[k] - targets[k]) / sigmas[k], 0.0) for k in names])
+        return res, sim.result
     return r
 
 
@@ -579,19 +580,42 @@ class SparseLM:
             def block(theta_ext, inputs, targets, mask, index, loc, r=r):
                 sub = theta_ext[index]
                 f = lambda s: r(theta_ext.at[index].set(s), inputs, targets, mask, loc)
-                return f(sub), jax.jacfwd(f)(sub)
+                (res, code), J = f(sub), jax.jacfwd(lambda s: f(s)[0])(sub)
+                return res, J, code
 
             jac = jax.jit(jax.vmap(block, in_axes=(None, 0, 0, 0, 0, 0)))
             res = jax.jit(jax.vmap(r, in_axes=(None, 0, 0, 0, 0)))
             tg = {k: jnp.asarray(b.targets[k]) for k in names}
             mask = jnp.asarray(b.mask)
             self.fns.append((jac, res, tg, mask, jnp.asarray(b.index), local))
+        #: Windows still in the fit, per batch; a window whose solve fails (diffrax's result
+        #: code, or a non-finite residual or Jacobian) at an accepted point is taken out and
+        #: reported in :attr:`failures`, and the rest of the fit goes on.
+        self.active = [np.ones(len(b.window_ids), bool) for b in batches]
+        self.failures: list[dict] = []
+
+    def _drop_failed(self, k, bad, codes):
+        import diffrax
+
+        b = self.batches[k]
+        for w in np.flatnonzero(bad & self.active[k]):
+            code = int(codes[w])
+            why = (diffrax.RESULTS._index_to_message[code].splitlines()[0] if code != 0
+                   else "the solve returned non-finite values (NaN or inf)")
+            self.failures.append({"test": b.test_ids[w], "window": b.window_ids[w], "solver": why})
+        self.active[k] = self.active[k] & ~bad
 
     def loss(self, theta) -> float:
+        """Loss over the active windows; inf if any of them fails at ``theta``."""
         te = jnp.concatenate([theta, jnp.zeros(1)])
         total = 0.0
-        for (jac, res, tg, mask, index, local), b in zip(self.fns, self.batches):
-            total += 0.5 * float(jnp.sum(res(te, b.inputs, tg, mask, local) ** 2))
+        for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
+            r, codes = res(te, b.inputs, tg, mask, local)
+            r, codes = np.asarray(r), np.asarray(codes)
+            act = self.active[k]
+            if np.any(act & ((codes != 0) | ~np.all(np.isfinite(r), axis=1))):
+                return np.inf
+            total += 0.5 * float(np.sum(r[act] ** 2))
         return total
 
     def normal_equations(self, theta):
@@ -600,46 +624,76 @@ class SparseLM:
         jtj = np.zeros((P, P))
         jtr = np.zeros(P)
         total = 0.0
-        for (jac, res, tg, mask, index, local), b in zip(self.fns, self.batches):
-            r, J = jac(te, b.inputs, tg, mask, index, local)
-            r, J, idx = np.asarray(r), np.asarray(J), np.asarray(index)
+        for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
+            r, J, codes = jac(te, b.inputs, tg, mask, index, local)
+            r, J, idx, codes = np.asarray(r), np.asarray(J), np.asarray(index), np.asarray(codes)
+            bad = (codes != 0) | ~np.all(np.isfinite(r), axis=1) | ~np.all(np.isfinite(J), axis=(1, 2))
+            if np.any(bad & self.active[k]):
+                self._drop_failed(k, bad, codes)
+            act = self.active[k]
+            r = np.where(act[:, None], np.nan_to_num(r), 0.0)
+            J = np.where(act[:, None, None], np.nan_to_num(J), 0.0)
             total += 0.5 * float(np.sum(r**2))
             blocks = np.einsum("wni,wnj->wij", J, J)
             np.add.at(jtj, (idx[:, :, None], idx[:, None, :]), blocks)
             np.add.at(jtr, idx, np.einsum("wni,wn->wi", J, r))
         return total, jtj[:-1, :-1], jtr[:-1]
 
-    def run(self, theta, max_steps, log, checkpoint=None, names=None, history=None, start_it=0, lam=1e-3):
+    def run(self, theta, max_steps, log, checkpoint=None, names=None, history=None, start_it=0, lam=1e-3,
+            ftol=1e-4, xtol=1e-6, gtol=1e-8, max_tries=12):
+        """Iterate until converged (relative decrease below ``ftol`` with a trusted quadratic
+        model, or a step below ``xtol`` relative to theta) or ``max_steps``."""
         history = list(history or [])
+        nu = 2.0
         it = start_it
         t0 = time.time()
         converged = False
         while it < max_steps:
+            n_failed = len(self.failures)
             f, A, g = self.normal_equations(theta)
+            for fl in self.failures[n_failed:]:
+                log(f"  solve failed in {fl['window']}: {fl['solver']} (window left out; the fit goes on)")
+            if not np.isfinite(f):
+                log("fit: no window left to fit")
+                break
             if not history:
                 history.append(f)
             d = np.diag(A).copy()
             damp_floor = 1e-9 * max(d.max(), 1e-300)
-            accepted = False
-            for _ in range(12):
-                M = A + lam * np.diag(d + damp_floor)
+            accepted, rho, fc = False, 0.0, f
+            for _ in range(max_tries):
+                D = d + damp_floor
+                M = A + lam * np.diag(D)
                 try:
                     delta = -np.linalg.solve(M, g)
                 except np.linalg.LinAlgError:
                     delta = -np.linalg.lstsq(M, g, rcond=None)[0]
+                # Gain ratio of actual to predicted decrease (Nielsen 1999 damping update).
+                predicted = 0.5 * float(delta @ (lam * D * delta - g))
                 cand = theta + jnp.asarray(delta)
                 fc = self.loss(cand)
-                if np.isfinite(fc) and fc < f:
+                rho = (f - fc) / max(predicted, 1e-300) if np.isfinite(fc) else -np.inf
+                if rho > 0:
                     theta, accepted = cand, True
-                    lam = max(lam / 3.0, 1e-9)
+                    lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 1e-12)
+                    nu = 2.0
                     break
-                lam *= 4.0
+                lam *= nu
+                nu *= 2.0
             it += 1
             history.append(fc if accepted else f)
             if checkpoint is not None:
                 _save_checkpoint(checkpoint, theta, history, it, names, lam)
             log(f"  iteration {it:4d}  loss {history[-1]:.6g}  lambda {lam:.2g}  ({time.time() - t0:.1f} s)")
-            if not accepted or abs(history[-2] - history[-1]) <= 1e-4 * abs(history[-2]):
+            if not accepted:
+                log("  no decrease found along the damped Gauss-Newton directions; stopping")
+                converged = bool(np.max(np.abs(g)) <= gtol * max(f, 1.0))
+                break
+            small_step = np.linalg.norm(delta) <= xtol * (np.linalg.norm(np.asarray(theta)) + xtol)
+            # A tiny decrease counts as convergence only where the quadratic model is trusted
+            # (rho near 1 with little damping), not after a short, heavily damped step.
+            flat = (history[-2] - history[-1]) <= ftol * abs(history[-2]) and rho > 0.5 and lam < 1.0
+            if small_step or flat:
                 converged = True
                 break
         return theta, history, it, converged, lam

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .gas import P_ATM
-from .recording import Recording, RecordingError, Test
+from .recording import Recording, RecordingError, Test, validate_test
 
 #: Unit -> (factor to SI, additive offset after scaling). ``_g`` marks gauge pressure.
 UNIT_CONVERSIONS = {
@@ -74,7 +74,16 @@ def import_zillen(paths) -> Recording:
 def _load_attrs(attrs_path, path):
     if attrs_path is None:
         raise RecordingError(path, "test attributes are needed (--attrs JSON: kind, configuration, ...)")
-    spec = json.loads(Path(attrs_path).read_text())
+    try:
+        spec = json.loads(Path(attrs_path).read_text())
+    except FileNotFoundError:
+        raise RecordingError(attrs_path, "attributes file not found") from None
+    except json.JSONDecodeError as e:
+        raise RecordingError(attrs_path, f"attributes file is not valid JSON: {e}") from None
+    if not isinstance(spec, dict):
+        raise RecordingError(attrs_path, "attributes file must hold a JSON object")
+    if "defaults" not in spec and "tests" not in spec:
+        spec = {"defaults": spec}  # a flat object: the same attributes for every file
     per_file = spec.get("tests", {})
     attrs = dict(spec.get("defaults", {}))
     attrs.update(per_file.get(Path(path).name, per_file.get(Path(path).stem, {})))
@@ -104,6 +113,7 @@ def import_csv(paths, attrs_path) -> Recording:
         attrs = _load_attrs(attrs_path, path)
         tid = attrs.pop("test_id", path.stem)
         tests[tid] = Test(tid, attrs, data)
+        validate_test(path, tests[tid])  # errors name the source file, not the output
     return Recording(tests=tests, rig="imported CSV", provenance=f"measured: CSV files {[Path(p).name for p in paths]}, "
                      "imported by kneeid.importers.import_csv")
 
@@ -149,6 +159,7 @@ def import_labview(paths, calibration_path, attrs_path) -> Recording:
         attrs = _load_attrs(attrs_path, path)
         tid = attrs.pop("test_id", path.stem)
         tests[tid] = Test(tid, attrs, data)
+        validate_test(path, tests[tid])
     return Recording(tests=tests, rig="imported LabVIEW logs",
                      provenance=f"measured: LabVIEW logs {[p.name for p in map(Path, paths)]}, calibration "
                                 f"{Path(calibration_path).name}; imported by kneeid.importers.import_labview")

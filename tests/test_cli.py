@@ -28,13 +28,13 @@ def test_generate_info_simulate(tmp_path):
                  "--effects", 'valve_null_offset={"offset_V": 0.05}']) == 0
     assert main(["info", str(out)]) == 0
     # Refuses to overwrite its output.
-    with pytest.raises(SystemExit):
-        main(["generate", "--out", str(out), "--protocols", "orifice_A_charge_8p0"])
+    assert main(["generate", "--out", str(out), "--protocols", "orifice_A_charge_8p0"]) == 2
     assert main(["simulate", str(out), "--out", str(tmp_path / "sim")]) == 0
     res = json.loads((tmp_path / "sim" / "simulate.json").read_text())
     assert res["orifice_A_charge_8p0"]["p_vessel"] < 5e3
 
 
-def test_unknown_effect_is_refused(tmp_path):
-    with pytest.raises(SystemExit, match="unknown effect"):
-        main(["generate", "--out", str(tmp_path / "x.h5"), "--effects", "gremlins"])
+def test_unknown_effect_is_refused(tmp_path, capsys):
+    assert main(["generate", "--out", str(tmp_path / "x.h5"), "--effects", "gremlins"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown effect 'gremlins'" in err and err.count("\n") == 1

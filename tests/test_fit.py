@@ -101,3 +101,26 @@ def test_friction_levels_fit_on_real_seal_recording():
     # Compression (v < 0) costs more force than extension on this rig at 5 bar.
     assert float(res.circuit.friction.negative.F_cf + res.circuit.friction.negative.F_sf) > \
         float(res.circuit.friction.positive.F_cf + res.circuit.friction.positive.F_sf)
+
+
+def test_a_failing_solve_is_reported_by_name_and_the_fit_goes_on(vessel_rec):
+    import dataclasses
+
+    from kneeid.circuit import SolverSettings
+
+    good = vessel_rec.tests["A_charge_7p0"]
+    data = {k: v.copy() for k, v in good.data.items()}
+    data["p_supply"][len(data["t"]) // 2:] = np.nan  # the vector field turns NaN half way
+    broken = dataclasses.replace(good, test_id="A_charge_broken", data=data)
+    rec = dataclasses.replace(vessel_rec, tests={**vessel_rec.tests, "A_charge_broken": broken})
+    truth = thesis_circuit()
+    start = eqx.tree_at(lambda c: c.valve.A_inlet.A_eff, truth, truth.valve.A_inlet.A_eff * 0.7)
+    lines = []
+    res = fit(start, rec, list(rec.tests), ("valve.A_eff",), max_steps=8, log=lines.append,
+              settings=SolverSettings(max_steps=4000))
+    assert [f["test"] for f in res.failures] == ["A_charge_broken"]
+    assert "steps" in res.failures[0]["solver"] or "non-finite" in res.failures[0]["solver"]
+    assert any("A_charge_broken" in s and "left out" in s for s in lines)
+    assert np.isfinite(res.loss_history[-1]) and res.loss_history[-1] < 0.05 * res.loss_history[0]
+    got = float(res.circuit.valve.A_inlet.A_eff[35])
+    assert got == pytest.approx(float(truth.valve.A_inlet.A_eff[35]), rel=0.03)

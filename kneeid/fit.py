@@ -413,13 +413,15 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
     sigmas = _sigmas(rec, test_ids)
     resid = jax.jit(residual_function(param, base, batches, sigmas, settings))
     theta = param.pack(base)
-    history, it, t_start, lam = [], 0, time.time(), 1e-3
+    history, it, t_start, lam, done, was_converged = [], 0, time.time(), 1e-3, False, False
     if checkpoint is not None and Path(checkpoint).exists():
         ck = np.load(checkpoint, allow_pickle=False)
         if list(ck["names"])[:len(param.names())] == param.names():
             theta, history, it = jnp.asarray(ck["theta"]), list(ck["history"]), int(ck["iterations"])
             lam = float(ck["lam"]) if "lam" in ck else lam
-            log(f"resumed from {checkpoint} at iteration {it}")
+            done = bool(ck["finished"]) if "finished" in ck else False
+            was_converged = bool(ck["converged"]) if "converged" in ck else False
+            log(f"resumed from {checkpoint} at iteration {it}{' (stage finished)' if done else ''}")
     loss = lambda th: 0.5 * float(jnp.sum(resid(th) ** 2))
     n_res = int(sum(b.mask.sum() * len(b.targets) for b in batches))
     log(f"fit: {len(theta)} parameters, {n_res} residuals in {sum(len(b.test_ids) for b in batches)} windows "
@@ -433,7 +435,9 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
         if len(theta) == P + lmz.L:
             full = jnp.asarray(theta)  # resumed with window states
         names = param.names() + lmz.local_names
-        full, history, it, converged, _ = lmz.run(full, max_steps, log, checkpoint, names, history, it, lam)
+        full, history, it, converged, _ = lmz.run(full, it if done else max_steps, log, checkpoint, names, history,
+                                                  it, lam)
+        converged = was_converged if done else converged
         theta = full[:P]
         f, A, g = lmz.normal_equations(full)
         failures = lmz.failures
@@ -496,12 +500,12 @@ def _stderr_from_normal(jtj, rss, n_res, names):
     return se, undetermined
 
 
-def _save_checkpoint(path, theta, history, it, names, lam=1e-3):
+def _save_checkpoint(path, theta, history, it, names, lam=1e-3, finished=False, converged=False):
     """Write the fit state atomically (a kill at any moment leaves the last good checkpoint)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez(tmp, theta=np.asarray(theta), history=np.asarray(history), iterations=it, names=np.asarray(names),
-             lam=lam)
+             lam=lam, finished=finished, converged=converged)
     tmp.replace(path)
 
 
@@ -658,6 +662,7 @@ class SparseLM:
                 break
             if not history:
                 history.append(f)
+                log(f"  iteration    0  loss {f:.6g}")
             d = np.diag(A).copy()
             damp_floor = 1e-9 * max(d.max(), 1e-300)
             accepted, rho, fc = False, 0.0, f
@@ -682,19 +687,21 @@ class SparseLM:
                 nu *= 2.0
             it += 1
             history.append(fc if accepted else f)
-            if checkpoint is not None:
-                _save_checkpoint(checkpoint, theta, history, it, names, lam)
+            finished = not accepted
+            if not accepted:
+                converged = bool(np.max(np.abs(g)) <= gtol * max(f, 1.0))
+            else:
+                small_step = np.linalg.norm(delta) <= xtol * (np.linalg.norm(np.asarray(theta)) + xtol)
+                # A tiny decrease counts as convergence only where the quadratic model is trusted
+                # (rho near 1 with little damping), not after a short, heavily damped step.
+                flat = (history[-2] - history[-1]) <= ftol * abs(history[-2]) and rho > 0.5 and lam < 1.0
+                finished = converged = bool(small_step or flat)
+            if checkpoint is not None:  # one atomic write per iteration, with the stop decision in it
+                _save_checkpoint(checkpoint, theta, history, it, names, lam, finished, converged)
             log(f"  iteration {it:4d}  loss {history[-1]:.6g}  lambda {lam:.2g}  ({time.time() - t0:.1f} s)")
             if not accepted:
                 log("  no decrease found along the damped Gauss-Newton directions; stopping")
-                converged = bool(np.max(np.abs(g)) <= gtol * max(f, 1.0))
-                break
-            small_step = np.linalg.norm(delta) <= xtol * (np.linalg.norm(np.asarray(theta)) + xtol)
-            # A tiny decrease counts as convergence only where the quadratic model is trusted
-            # (rho near 1 with little damping), not after a short, heavily damped step.
-            flat = (history[-2] - history[-1]) <= ftol * abs(history[-2]) and rho > 0.5 and lam < 1.0
-            if small_step or flat:
-                converged = True
+            if finished:
                 break
         return theta, history, it, converged, lam
 

@@ -38,3 +38,66 @@ def test_unknown_effect_is_refused(tmp_path, capsys):
     assert main(["generate", "--out", str(tmp_path / "x.h5"), "--effects", "gremlins"]) == 2
     err = capsys.readouterr().err
     assert "unknown effect 'gremlins'" in err and err.count("\n") == 1
+
+
+def _wait_for_checkpoint(proc, path, min_iterations, timeout=300):
+    import time
+
+    import numpy as np
+
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if proc.poll() is not None:
+            return False
+        if path.exists():
+            try:
+                if int(np.load(path)["iterations"]) >= min_iterations:
+                    return True
+            except Exception:  # noqa: BLE001 - being replaced at this instant
+                pass
+        time.sleep(0.1)
+    return False
+
+
+def test_killed_fit_resumes_to_the_same_result(tmp_path):
+    """SIGINT, then SIGKILL, part-way through a fit; each rerun resumes from the checkpoint and
+    the final fit.json equals that of an uninterrupted run. The input is never modified."""
+    import hashlib
+    import signal
+
+    from kneeid.protocols import orifice_protocols
+    from kneeid.recording import write_recording
+    from kneeid.rig import VirtualRig
+
+    protos = [p for p in orifice_protocols() if p.test_id in ("orifice_A_charge_6p6", "orifice_A_discharge_3p4")]
+    assert len(protos) == 2
+    rec = tmp_path / "rec.h5"
+    write_recording(VirtualRig(seed=8).record(protos, output_rate_hz=200.0), rec)
+    digest = hashlib.sha256(rec.read_bytes()).hexdigest()
+    base = ["-m", "kneeid.cli", "fit", str(rec), "--train", "orifice", "--max-steps", "6", "--no-plots",
+            "--start", "perturbed:3"]
+    ref = subprocess.run([sys.executable, *base, "--out", str(tmp_path / "ref")], capture_output=True, text=True,
+                         timeout=600)
+    assert ref.returncode == 0, ref.stderr
+    out = tmp_path / "run"
+    ck = out / "checkpoint_orifice.npz"
+    p = subprocess.Popen([sys.executable, *base, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    assert _wait_for_checkpoint(p, ck, 1)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 130 and "interrupted" in err and "Traceback" not in err
+    p = subprocess.Popen([sys.executable, *base, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    assert _wait_for_checkpoint(p, ck, 2)
+    p.kill()
+    p.wait(timeout=60)
+    done = subprocess.run([sys.executable, *base, "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "resumed from" in done.stdout
+    a = json.loads((tmp_path / "ref" / "fit.json").read_text())
+    b = json.loads((out / "fit.json").read_text())
+    assert a["parameters"] == b["parameters"]
+    assert a["optimizer"]["iterations"] == b["optimizer"]["iterations"]
+    assert a["metrics"] == b["metrics"]
+    assert hashlib.sha256(rec.read_bytes()).hexdigest() == digest

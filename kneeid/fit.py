@@ -141,8 +141,12 @@ class Parametrisation:
     @staticmethod
     def _to_phys(kind, th, scale):
         if kind in Parametrisation._BOX:
+            # Clipped value with the gradient of the identity ("straight-through"): a leaf at
+            # its bound keeps a gradient that can pull it back inside (a plain clip would
+            # leave it dead there). SparseLM also projects theta onto the box each step.
             lo, hi = Parametrisation._BOX[kind]
-            return jnp.clip(scale * th, lo, hi)
+            x = scale * th
+            return x + jax.lax.stop_gradient(jnp.clip(x, lo, hi) - x)
         if kind == "log":
             return scale * jnp.exp(th)
         if kind == "sigmoid01":
@@ -182,6 +186,15 @@ class Parametrisation:
             i += n
         getters = [lf.get for lf in self.leaves]
         return eqx.tree_at(lambda c: [g(c) for g in getters], circuit, new)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Box bounds of theta (-inf / inf where unbounded), for projected steps."""
+        lo, hi = [], []
+        for lf, n in zip(self.leaves, self.sizes):
+            b = self._BOX.get(lf.kind, (-np.inf * lf.scale, np.inf * lf.scale))
+            lo += [b[0] / lf.scale] * n
+            hi += [b[1] / lf.scale] * n
+        return np.asarray(lo, float), np.asarray(hi, float)
 
     def names(self) -> list[str]:
         out = []
@@ -388,9 +401,18 @@ class FitResult:
     window_states: dict = dataclasses.field(default_factory=dict)
 
 
+#: Solver settings of the fits. Tighter than the simulation default (1e-6) because the
+#: forward-mode tangents are not error-controlled: near a stiff equilibrium (a vessel held at
+#: supply pressure through a wide-open orifice, time constant ~0.1 ms) the controller lets the
+#: step grow to the stability limit, where the primal stays within tolerance but its tangent
+#: oscillates and grows without bound (seen: |dp/dA| of 1e17 against 4e5 by finite differences
+#: at 1e-6; correct at 1e-8). Error control on the sensitivities themselves is the full fix.
+FIT_SETTINGS = SolverSettings(rtol=1e-8, atol=1e-8, adjoint="forward")
+
+
 def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b", "valve.beta", "friction",
         "cylinder.dead_volumes"), *, window: float | None = 1.0, residual_rate: float = 100.0,
-        max_steps: int = 30, chunk: int = 5, optimizer: str = "sparse-lm", settings: SolverSettings = SolverSettings(),
+        max_steps: int = 30, chunk: int = 5, optimizer: str = "sparse-lm", settings: SolverSettings | None = None,
         checkpoint: Path | None = None, log=print, learning_rate: float = 0.02,
         window_states: bool = True, window_init: dict | None = None) -> FitResult:
     """Fit the ``groups`` of ``base`` to the tests ``test_ids`` of ``rec`` all at once.
@@ -407,13 +429,13 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
     import optimistix as optx
 
     param = Parametrisation(base, groups)
-    if optimizer in ("lm", "sparse-lm"):
-        settings = dataclasses.replace(settings, adjoint="forward")
+    settings = FIT_SETTINGS if settings is None else settings
+    settings = dataclasses.replace(settings, adjoint="recursive" if optimizer == "adam" else "forward")
     batches = make_windows(rec, test_ids, window, residual_rate)
     sigmas = _sigmas(rec, test_ids)
     resid = jax.jit(residual_function(param, base, batches, sigmas, settings))
     theta = param.pack(base)
-    history, it, t_start, lam, done, was_converged = [], 0, time.time(), 1e-3, False, False
+    history, it, t_start, lam, done, was_converged = [], 0, time.time(), 1.0, False, False
     if checkpoint is not None and Path(checkpoint).exists():
         ck = np.load(checkpoint, allow_pickle=False)
         if list(ck["names"])[:len(param.names())] == param.names():
@@ -553,6 +575,7 @@ class SparseLM:
                  settings: SolverSettings, window_states: bool = True):
         self.param, self.base, self.batches = param, base, batches
         self.P = int(param.offsets[-1])
+        self.lower, self.upper = param.bounds()
         fwd = dataclasses.replace(settings, adjoint="forward")
         shift = float(base.valve.u_neutral) - 5.0
         self.local_names = []
@@ -648,7 +671,7 @@ class SparseLM:
         """Iterate until converged (relative decrease below ``ftol`` with a trusted quadratic
         model, or a step below ``xtol`` relative to theta) or ``max_steps``."""
         history = list(history or [])
-        nu = 2.0
+        nu, stalls = 2.0, 0
         it = start_it
         t0 = time.time()
         converged = False
@@ -666,16 +689,27 @@ class SparseLM:
             d = np.diag(A).copy()
             damp_floor = 1e-9 * max(d.max(), 1e-300)
             accepted, rho, fc = False, 0.0, f
+            # Active set: box-bounded entries sitting on a bound with the descent direction
+            # pointing out of the box are held for this iteration (projecting a step computed
+            # with them free would spoil the others' step).
+            th_np = np.asarray(theta)
+            free = np.ones(len(g), bool)
+            free[:self.P] = ~(((th_np[:self.P] <= self.lower + 1e-12) & (g[:self.P] > 0))
+                              | ((th_np[:self.P] >= self.upper - 1e-12) & (g[:self.P] < 0)))
             for _ in range(max_tries):
                 D = d + damp_floor
-                M = A + lam * np.diag(D)
+                M = (A + lam * np.diag(D))[np.ix_(free, free)]
+                delta = np.zeros(len(g))
                 try:
-                    delta = -np.linalg.solve(M, g)
+                    delta[free] = -np.linalg.solve(M, g[free])
                 except np.linalg.LinAlgError:
-                    delta = -np.linalg.lstsq(M, g, rcond=None)[0]
+                    delta[free] = -np.linalg.lstsq(M, g[free], rcond=None)[0]
+                cand = th_np + delta
+                cand[:self.P] = np.clip(cand[:self.P], self.lower, self.upper)  # projected step
+                delta = cand - th_np
                 # Gain ratio of actual to predicted decrease (Nielsen 1999 damping update).
-                predicted = 0.5 * float(delta @ (lam * D * delta - g))
-                cand = theta + jnp.asarray(delta)
+                predicted = -float(g @ delta) - 0.5 * float(delta @ (A @ delta))
+                cand = jnp.asarray(cand)
                 fc = self.loss(cand)
                 rho = (f - fc) / max(predicted, 1e-300) if np.isfinite(fc) else -np.inf
                 if rho > 0:
@@ -695,7 +729,9 @@ class SparseLM:
                 # A tiny decrease counts as convergence only where the quadratic model is trusted
                 # (rho near 1 with little damping), not after a short, heavily damped step.
                 flat = (history[-2] - history[-1]) <= ftol * abs(history[-2]) and rho > 0.5 and lam < 1.0
-                finished = converged = bool(small_step or flat)
+                tiny = (history[-2] - history[-1]) <= ftol * abs(history[-2])
+                stalls = stalls + 1 if tiny else 0
+                finished = converged = bool(small_step or flat or stalls >= 3)
             if checkpoint is not None:  # one atomic write per iteration, with the stop decision in it
                 _save_checkpoint(checkpoint, theta, history, it, names, lam, finished, converged)
             log(f"  iteration {it:4d}  loss {history[-1]:.6g}  lambda {lam:.2g}  ({time.time() - t0:.1f} s)")

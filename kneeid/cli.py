@@ -1,4 +1,4 @@
-"""Command-line interface: ``kneeid generate | import | info | simulate | fit``.
+"""Command-line interface: ``kneeid generate | import | info | simulate | fit | compare-flow``.
 
 User errors (bad files, bad options) print one clear line and exit with status 2, without a
 traceback. float64 is switched on here, at the entry point.
@@ -109,6 +109,12 @@ def cmd_fit(args):
     run_fit_cli(args)
 
 
+def cmd_compare_flow(args):
+    from .compare import run_compare_cli
+
+    run_compare_cli(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="kneeid", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -160,6 +166,15 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--window", type=float, default=1.0, help="multiple-shooting window length (s)")
     f.add_argument("--no-plots", action="store_true")
     f.set_defaults(func=cmd_fit)
+    c = sub.add_parser("compare-flow", help="identify and compare orifice flow models on the vessel tests")
+    c.add_argument("file")
+    c.add_argument("--out", required=True)
+    c.add_argument("--flow-functions", nargs="+", default=["theoretical", "iso1989", "extended", "iso2013"])
+    c.add_argument("--discharge", nargs="+", default=["constant", "pugi"])
+    c.add_argument("--max-steps", type=int, default=8, help="LM iterations per model")
+    c.add_argument("--small-band", type=float, default=1.0, help="small opening: command within this many V of neutral")
+    c.add_argument("--no-plots", action="store_true")
+    c.set_defaults(func=cmd_compare_flow)
     return p
 
 

@@ -29,7 +29,7 @@ from .recording import Recording
 from .signals import moving_average
 from .valve import PATHS
 
-GROUPS = ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "valve.cd", "valve.u_neutral",
+GROUPS = ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "valve.cd", "valve.u_neutral", "valve.cracking_pressure",
           "cylinder.dead_volumes", "friction", "friction.levels", "vessel.dead_volume")
 #: Lower bound of the cracking ratio: P_atm / P_supply (Table 4.2, min P_d/P_u).
 A_MIN = P_ATM / 7.0e5
@@ -77,6 +77,9 @@ class Parametrisation:
                 leaves.append(_Leaf(f"valve.{p}.beta", lambda c, p=p: getattr(c.valve, p).beta, "clip01", open_[p], 0.1))
         if "valve.cd" in groups and hasattr(v.cd, "value"):
             leaves.append(_Leaf("valve.Cd", lambda c: c.valve.cd.value, "sigmoid01", np.ones((), bool)))
+        if "valve.cracking_pressure" in groups and hasattr(v.flow, "cracking_pressure"):
+            leaves.append(_Leaf("valve.cracking_pressure", lambda c: c.valve.flow.cracking_pressure, "clip_dp",
+                                np.ones((), bool), 1e3))
         if "valve.u_neutral" in groups:
             leaves.append(_Leaf("valve.u_neutral", lambda c: c.valve.u_neutral, "affine", np.ones((), bool), 0.1))
         if "cylinder.dead_volumes" in groups:
@@ -135,7 +138,7 @@ class Parametrisation:
     #: Box bounds of the clipped kinds (Table 4.2). b, a and beta are affine in theta and
     #: clipped to their bounds: their identified values often sit on a bound (b = 0: never
     #: choked; a = 1: no cracking; beta = 1), where a sigmoid would have a vanishing gradient.
-    _BOX = {"clip_b": (0.0, P_CR), "clip_a": (A_MIN, 1.0), "clip01": (0.0, 1.0)}
+    _BOX = {"clip_b": (0.0, P_CR), "clip_a": (A_MIN, 1.0), "clip01": (0.0, 1.0), "clip_dp": (0.0, 1.0e5)}
 
     # forward transforms (theta -> physical) on the trained entries
     @staticmethod
@@ -546,6 +549,22 @@ _STATE_SCALE = np.array([1e3, 1e3, 1e-4, 1e-2])
 _N_STATES = {"vessel": 1, "cylinder_fixed": 2, "cylinder_free": 4, "cylinder_driven": 0}
 
 
+def _state_index(name: str) -> int:
+    return ("p1", "p2", "x", "v").index(name.rsplit(".", 1)[1])
+
+
+def _state_prior_sd(conf: str, sigmas: dict, dt: float, k: float = 3.0) -> np.ndarray:
+    """Prior standard deviations of the window-state corrections [p1, p2, x, v]: ``k`` times
+    the noise of the measured value (pressures, position) and of the velocity estimated as
+    the least-squares slope of 11 position samples spaced ``dt``."""
+    p1 = sigmas.get("p_vessel", sigmas.get("p_A", 1e3))
+    p2 = sigmas.get("p_B", p1)
+    sx = sigmas.get("x", 1e-5)
+    n = 11
+    sv = sx * np.sqrt(12.0 / (n * (n * n - 1))) / dt
+    return k * np.array([p1, p2, sx, sv])
+
+
 def _window_residual(param, base, conf, settings, sigmas, names, P):
     """Residual of one window; its initial state is the measured one plus the window's own
     re-estimated correction theta_ext[local] (multiple shooting with free window states)."""
@@ -579,19 +598,28 @@ class SparseLM:
         fwd = dataclasses.replace(settings, adjoint="forward")
         shift = float(base.valve.u_neutral) - 5.0
         self.local_names = []
+        prior_sd = []
         locals_ = []
         for b in batches:
             n_loc = _N_STATES[b.configuration]
             rows = []
+            dt = float(np.median(np.diff(np.asarray(b.inputs.t[0]))))
+            sd = _state_prior_sd(b.configuration, sigmas, dt)
             for wid in b.window_ids:
                 if window_states:
                     start = self.P + len(self.local_names)
                     rows.append(np.arange(start, start + n_loc))
                     self.local_names += [f"window_state[{wid}].{k}" for k in ("p1", "p2", "x", "v")[:n_loc]]
+                    prior_sd += list(sd[:n_loc])
                 else:
                     rows.append(np.full(n_loc, -1))
             locals_.append(rows)
         self.L = len(self.local_names)
+        #: Gaussian prior on the window-state corrections (theta units): precision
+        #: (scale / sd)^2, sd a few times the uncertainty of the measured initial state. It
+        #: keeps multiple shooting from explaining a poor model with absurd initial states.
+        self.prior_w = (_STATE_SCALE[[_state_index(n) for n in self.local_names]]
+                        / np.asarray(prior_sd, float)) ** 2 if self.L else np.zeros(0)
         dummy = self.P + self.L
         self.fns = []
         for b, rows in zip(batches, locals_):
@@ -632,10 +660,15 @@ class SparseLM:
             self.failures.append({"test": b.test_ids[w], "window": b.window_ids[w], "solver": why})
         self.active[k] = self.active[k] & ~bad
 
+    def _prior(self, theta) -> float:
+        loc = np.asarray(theta)[self.P:self.P + self.L]
+        return 0.5 * float(np.sum(self.prior_w * loc**2))
+
     def loss(self, theta) -> float:
-        """Loss over the active windows; inf if any of them fails at ``theta``."""
+        """Loss over the active windows (plus the window-state prior); inf if any of them
+        fails at ``theta``."""
         te = jnp.concatenate([theta, jnp.zeros(1)])
-        total = 0.0
+        total = self._prior(theta)
         for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
             r, codes = res(te, b.inputs, tg, mask, local)
             r, codes = np.asarray(r), np.asarray(codes)
@@ -650,7 +683,10 @@ class SparseLM:
         P = self.P + self.L + 1
         jtj = np.zeros((P, P))
         jtr = np.zeros(P)
-        total = 0.0
+        total = self._prior(theta)
+        loc = slice(self.P, self.P + self.L)
+        jtj[loc, loc] += np.diag(self.prior_w)
+        jtr[loc] += self.prior_w * np.asarray(theta)[loc]
         for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
             r, J, codes = jac(te, b.inputs, tg, mask, index, local)
             r, J, idx, codes = np.asarray(r), np.asarray(J), np.asarray(index), np.asarray(codes)
@@ -761,12 +797,15 @@ def default_split(rec: Recording) -> tuple[list, list]:
 
 
 def _signal_level(test) -> float:
-    """The tested command level of an orifice square wave (the end other than 0 or 10 V)."""
+    """The tested command level of an orifice square wave (Table H.2): A-charge and B-discharge
+    tests alternate 0 V with a level of 5-10 V, A-discharge and B-charge tests alternate a
+    level of 0-5 V with 10 V (so the 10 V and 0 V levels are told apart by channel and kind)."""
     s = test.attrs.get("signal", {})
     if s.get("type") != "square":
         return 0.0
     hi, lo = s["offset"] + s["amplitude"], s["offset"] - s["amplitude"]
-    return lo if abs(hi - 10.0) < 1e-6 else hi
+    up = (test.attrs.get("channel") == "A") == (test.kind == "orifice_charge")
+    return hi if up else lo
 
 
 def fit_json(rec: Recording, circuit: Circuit, result_stages: list, metrics_: dict, groups_trained: set) -> dict:

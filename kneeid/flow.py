@@ -107,6 +107,9 @@ class AbstractFlowFunction(eqx.Module):
     """
 
     name: ClassVar[str]
+    #: Which orifice-table columns the model uses, i.e. which are identified (Table 4.2);
+    #: the others are held at their table values.
+    table_parameters: ClassVar[tuple[str, ...]] = ("A_eff", "b", "a", "beta")
     laminar_band: float = eqx.field(static=True, default=_DEFAULT_LAMINAR_BAND, kw_only=True)
     cutoff_width: float = eqx.field(static=True, default=_DEFAULT_CUTOFF_WIDTH, kw_only=True)
 
@@ -139,6 +142,7 @@ class TheoreticalFlow(AbstractFlowFunction):
     """
 
     name: ClassVar[str] = "theoretical"
+    table_parameters: ClassVar[tuple[str, ...]] = ("A_eff",)
 
     def psi(self, p_u, p_d, b=None, a=None, beta=None):
         r = jnp.asarray(p_d, dtype=float) / jnp.asarray(p_u, dtype=float)
@@ -159,6 +163,7 @@ class ISO1989Flow(AbstractFlowFunction):
     Uses ``b``; ``a`` = 1 and ``beta`` = 1/2 are fixed (Table 4.2)."""
 
     name: ClassVar[str] = "iso1989"
+    table_parameters: ClassVar[tuple[str, ...]] = ("A_eff", "b")
 
     def psi(self, p_u, p_d, b, a=None, beta=None):
         r = jnp.asarray(p_d, dtype=float) / jnp.asarray(p_u, dtype=float)
@@ -194,6 +199,7 @@ class ISO2013Flow(AbstractFlowFunction):
 
     cracking_pressure: Array = eqx.field(converter=jnp.asarray, default=0.0)
     name: ClassVar[str] = "iso2013"
+    table_parameters: ClassVar[tuple[str, ...]] = ("A_eff", "b", "beta")
 
     def psi(self, p_u, p_d, b, a=None, beta=0.5):
         p_u = jnp.asarray(p_u, dtype=float)

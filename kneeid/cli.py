@@ -165,6 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--max-steps", type=int, default=6, help="LM iterations per stage (the joint stage gets a third)")
     f.add_argument("--window", type=float, default=1.0, help="multiple-shooting window length (s)")
     f.add_argument("--no-plots", action="store_true")
+    f.add_argument("--no-friction-map", action="store_true",
+                   help="do not start the friction from the quasi-static friction map (section 4.3.3)")
     f.set_defaults(func=cmd_fit)
     c = sub.add_parser("compare-flow", help="identify and compare orifice flow models on the vessel tests")
     c.add_argument("file")

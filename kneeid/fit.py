@@ -190,6 +190,31 @@ class Parametrisation:
         getters = [lf.get for lf in self.leaves]
         return eqx.tree_at(lambda c: [g(c) for g in getters], circuit, new)
 
+    #: Prior standard deviation of a table's second difference along the command grid, in
+    #: theta units: 0.5 in log A_eff, 0.1 in b, a and beta.
+    _SMOOTH_SD = {"log": 0.5, "clip_b": 1.0, "clip_a": 1.0, "clip01": 1.0}
+
+    def smoothness_matrix(self) -> np.ndarray:
+        """Q (P x P) of the table smoothness prior 1/2 theta^T Q theta = 1/2 sum ((theta_{k-1}
+        - 2 theta_k + theta_{k+1}) / sd)^2 over neighbouring open entries of each trained
+        table. It is weak against any data (data curvatures are 1e3-1e8 in these units) and
+        fills the entries no test visits from their neighbours, instead of leaving them at an
+        arbitrary start (they are still reported undetermined)."""
+        P = int(self.offsets[-1])
+        Q = np.zeros((P, P))
+        for lf, off, n in zip(self.leaves, self.offsets[:-1], self.sizes):
+            if np.ndim(lf.mask) != 1 or lf.kind not in self._SMOOTH_SD:
+                continue
+            entries = np.flatnonzero(lf.mask)
+            w = 1.0 / self._SMOOTH_SD[lf.kind] ** 2
+            for j in range(1, len(entries) - 1):
+                if entries[j + 1] - entries[j - 1] != 2:
+                    continue
+                d = np.zeros(P)
+                d[off + j - 1], d[off + j], d[off + j + 1] = 1.0, -2.0, 1.0
+                Q += w * np.outer(d, d)
+        return Q
+
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Box bounds of theta (-inf / inf where unbounded), for projected steps."""
         lo, hi = [], []
@@ -464,7 +489,7 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
                                                   it, lam)
         converged = was_converged if done else converged
         theta = full[:P]
-        f, A, g = lmz.normal_equations(full)
+        f, A, g = lmz.normal_equations(full, prior=False)
         failures = lmz.failures
         stderr, undetermined = _stderr_from_normal(A[:P, :P], 2 * f, n_res, param.names())
         return FitResult(param.unpack(theta, base), np.asarray(theta), param.names(), history, it, converged,
@@ -591,7 +616,7 @@ class SparseLM:
     only if the loss decreases (lambda / 3), else lambda * 4."""
 
     def __init__(self, param: Parametrisation, base: Circuit, batches: list[WindowBatch], sigmas: dict,
-                 settings: SolverSettings, window_states: bool = True):
+                 settings: SolverSettings, window_states: bool = True, table_prior: bool = True):
         self.param, self.base, self.batches = param, base, batches
         self.P = int(param.offsets[-1])
         self.lower, self.upper = param.bounds()
@@ -620,6 +645,7 @@ class SparseLM:
         #: keeps multiple shooting from explaining a poor model with absurd initial states.
         self.prior_w = (_STATE_SCALE[[_state_index(n) for n in self.local_names]]
                         / np.asarray(prior_sd, float)) ** 2 if self.L else np.zeros(0)
+        self.Q = param.smoothness_matrix() if table_prior else np.zeros((self.P, self.P))
         dummy = self.P + self.L
         self.fns = []
         for b, rows in zip(batches, locals_):
@@ -661,8 +687,10 @@ class SparseLM:
         self.active[k] = self.active[k] & ~bad
 
     def _prior(self, theta) -> float:
-        loc = np.asarray(theta)[self.P:self.P + self.L]
-        return 0.5 * float(np.sum(self.prior_w * loc**2))
+        th = np.asarray(theta)
+        loc = th[self.P:self.P + self.L]
+        glob = th[:self.P]
+        return 0.5 * float(np.sum(self.prior_w * loc**2)) + 0.5 * float(glob @ self.Q @ glob)
 
     def loss(self, theta) -> float:
         """Loss over the active windows (plus the window-state prior); inf if any of them
@@ -678,15 +706,21 @@ class SparseLM:
             total += 0.5 * float(np.sum(r[act] ** 2))
         return total
 
-    def normal_equations(self, theta):
+    def normal_equations(self, theta, prior: bool = True):
+        """Loss, Gauss-Newton matrix J^T J and gradient J^T r at ``theta`` (with the priors,
+        unless ``prior`` is False: then the data's alone, for standard errors)."""
         te = jnp.concatenate([theta, jnp.zeros(1)])
         P = self.P + self.L + 1
         jtj = np.zeros((P, P))
         jtr = np.zeros(P)
-        total = self._prior(theta)
-        loc = slice(self.P, self.P + self.L)
-        jtj[loc, loc] += np.diag(self.prior_w)
-        jtr[loc] += self.prior_w * np.asarray(theta)[loc]
+        total = 0.0
+        if prior:
+            total = self._prior(theta)
+            loc = slice(self.P, self.P + self.L)
+            jtj[loc, loc] += np.diag(self.prior_w)
+            jtr[loc] += self.prior_w * np.asarray(theta)[loc]
+            jtj[:self.P, :self.P] += self.Q
+            jtr[:self.P] += self.Q @ np.asarray(theta)[:self.P]
         for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
             r, J, codes = jac(te, b.inputs, tg, mask, index, local)
             r, J, idx, codes = np.asarray(r), np.asarray(J), np.asarray(index), np.asarray(codes)
@@ -916,6 +950,15 @@ def run_fit_cli(args):
         ids = [t for t in train if rec.tests[t].configuration in confs]
         if not ids:
             continue
+        if stage == "cylinder" and not args.no_friction_map:
+            # Section 4.3.3's quasi-static friction map starts the friction where the data put
+            # it (seconds, no ODE), so the dynamic fit does not begin far from it.
+            from .classic import initial_friction_from_map
+
+            log("stage friction_map: Stribeck curve from mid-stroke constant-velocity windows")
+            circuit, rep = initial_friction_from_map(circuit, rec, ids, log=log)
+            stages_run.append({"stage": "friction_map", "groups": ["friction"], "tests": ids, "iterations": 0,
+                               "converged": True, "seconds": 0.0, "report": rep})
         log(f"stage {stage}: groups {', '.join(groups)} on {len(ids)} tests")
         res = fit(circuit, rec, ids, groups, window=args.window, max_steps=args.max_steps if stage != "joint" else max(1, args.max_steps // 3),
                   checkpoint=out / f"checkpoint_{stage}.npz", log=log, window_init=states)

@@ -107,3 +107,23 @@ def stack(inputs: list[TestInputs]) -> tuple[TestInputs, np.ndarray]:
         padded.append(TestInputs(**fields))
         masks.append(np.arange(n) < m)
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *padded), np.stack(masks)
+
+
+def shard(batch, devices=None):
+    """Place a stacked batch (leading axis = tests) across ``devices`` (default: all of
+    ``jax.devices()``) with :mod:`jax.sharding`, padding the batch by repeating its last test
+    up to a multiple of the device count. A jitted ``vmap`` over the result then runs each
+    device's share of the tests on that device. Returns (sharded batch, number of real tests).
+
+    On one host with several accelerators this needs nothing more; across hosts, start every
+    process with :func:`jax.distributed.initialize` and pass ``jax.devices()`` (all hosts'
+    devices): each process then feeds and receives its addressable shards."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = list(jax.devices() if devices is None else devices)
+    n = int(jax.tree_util.tree_leaves(batch)[0].shape[0])
+    m = -(-n // len(devices)) * len(devices)
+    if m != n:
+        batch = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], m - n, axis=0)]), batch)
+    sharding = NamedSharding(Mesh(np.asarray(devices), ("tests",)), PartitionSpec("tests"))
+    return jax.device_put(batch, sharding), n

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .batch import inputs_from_test, measured, stack
+from .batch import inputs_from_test, measured, shard, stack
 from .circuit import SIGNALS, Circuit, SolverSettings, TestInputs
 from .gas import P_ATM, P_CR
 from .recording import Recording
@@ -369,10 +369,13 @@ def solve_report(param, base, batches, settings, theta) -> list[dict]:
     return bad
 
 
-def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSettings(), log=None) -> dict:
+def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSettings(), log=None,
+                   devices=None) -> dict:
     """Whole-test simulations (no windows): test id -> signals (NumPy). Tests of one
     configuration whose lengths are within a factor 1.6 run as one padded, ``vmap``ped,
-    compiled batch (fewer compilations for a little wasted integration)."""
+    compiled batch (fewer compilations for a little wasted integration). With several
+    ``devices`` (default: all, when there is more than one) each batch is sharded across
+    them (:func:`kneeid.batch.shard`)."""
     groups = {}
     by_conf = {}
     for tid in test_ids:
@@ -389,6 +392,8 @@ def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSe
     done = 0
     for (conf, _), ids in sorted(groups.items()):
         batch, _ = stack([inputs_from_test(rec.tests[t]) for t in ids])
+        if devices is not None or jax.device_count() > 1:
+            batch, _ = shard(batch, devices)
         duration = float(jnp.max(batch.t[:, -1] - batch.t[:, 0]))
         settings = dataclasses.replace(settings, max_steps=max(settings.max_steps, int(20_000 * duration)))
         run = jax.jit(jax.vmap(lambda c, i: c.simulate(conf, i, settings), in_axes=(None, 0)))
@@ -442,7 +447,7 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
         "cylinder.dead_volumes"), *, window: float | None = 1.0, residual_rate: float = 100.0,
         max_steps: int = 30, chunk: int = 5, optimizer: str = "sparse-lm", settings: SolverSettings | None = None,
         checkpoint: Path | None = None, log=print, learning_rate: float = 0.02,
-        window_states: bool = True, window_init: dict | None = None) -> FitResult:
+        window_states: bool = True, window_init: dict | None = None, table_prior: bool = True) -> FitResult:
     """Fit the ``groups`` of ``base`` to the tests ``test_ids`` of ``rec`` all at once.
 
     ``optimizer``: "lm" (optimistix Levenberg-Marquardt, forward-mode Jacobian) or "adam"
@@ -478,7 +483,7 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
         f"({len(batches)} batches), optimizer {optimizer}")
     converged = False
     if optimizer == "sparse-lm":
-        lmz = SparseLM(param, base, batches, sigmas, settings, window_states)
+        lmz = SparseLM(param, base, batches, sigmas, settings, window_states, table_prior)
         P = len(param.names())
         init_states = np.array([float((window_init or {}).get(n, 0.0)) for n in lmz.local_names])
         full = jnp.concatenate([jnp.asarray(theta)[:P], jnp.asarray(init_states)])

@@ -1,0 +1,350 @@
+"""Benchmark runner (issue 7): every figure is a ratio against a reference measured in the
+same run. Writes ``benchmarks/results/report.json`` and ``report.md``.
+
+* scipy     -- fit of vessel-test orifice areas: kneeid (JAX, diffrax, block-sparse LM with
+               forward-mode Jacobians) against the same model in plain vectorised NumPy,
+               integrated by scipy.integrate.solve_ivp (LSODA, piecewise between command
+               changes) and fitted by scipy.optimize.least_squares with finite-difference
+               Jacobians, from the same start: wall time to the same final loss.
+* gradient  -- value-and-gradient of the full loss (reverse mode) over the loss alone.
+* batching  -- per-test cost of N tests in one vmapped call against N single calls.
+* rtf       -- real-time factor of simulating each configuration.
+* coldstart -- JIT compile time against run time; persistent compilation cache across processes.
+
+    python benchmarks/run.py [--only scipy gradient batching rtf coldstart] [--quick]
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from kneeid import make_inputs, thesis_circuit  # noqa: E402
+from kneeid.batch import inputs_from_test, stack  # noqa: E402
+from kneeid.fit import Parametrisation, fit, make_windows  # noqa: E402
+from kneeid.gas import P_ATM, PSI_CHOKED, R_AIR, T_REF  # noqa: E402
+from kneeid.protocols import command, dynamic_protocols  # noqa: E402
+from kneeid.recording import read_recording  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "data" / "default.h5"
+SCIPY_TESTS = ["orifice_A_charge_6p0", "orifice_A_charge_8p0", "orifice_A_discharge_3p0", "orifice_A_discharge_4p0"]
+
+
+def _timeit(f, repeats=3):
+    f()  # warm
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+# ----------------------------------------------------------------------------- SciPy reference
+class NumpyVessel:
+    """The vessel circuit of Eq 4.20 with the extended flow function (Eq 4.19, square
+    restored), constant Cd and table interpolation, in plain NumPy (no smoothing)."""
+
+    def __init__(self, circuit, test):
+        v = circuit.valve
+        self.grid = np.asarray(v.u_grid)
+        self.cd = float(v.cd.value)
+        self.shift = float(v.u_neutral) - 5.0
+        ch = test.attrs["channel"]
+        self.tab_in = {k: np.asarray(getattr(getattr(v, f"{ch}_inlet"), k)) for k in ("A_eff", "b", "a", "beta")}
+        self.tab_ex = {k: np.asarray(getattr(getattr(v, f"{ch}_exhaust"), k)) for k in ("A_eff", "b", "a", "beta")}
+        self.a_in, self.a_ex = float(circuit.heat.alpha_in), float(circuit.heat.alpha_ex)
+        inp = inputs_from_test(test)
+        self.t = np.asarray(inp.t)
+        self.t_hold, self.u_hold = np.asarray(inp.t_hold), np.asarray(inp.u_hold)
+        self.ps = np.asarray(inp.p_supply)
+        self.V = float(inp.volume) + float(circuit.vessel.dead_volume)
+        self.p0 = float(inp.initial[0])
+
+    @staticmethod
+    def _psi(r, b, a, beta):
+        s = np.clip((r - b) / max(a - b, 1e-9), 0.0, 1.0)
+        return np.where(r >= a, 0.0, PSI_CHOKED * (1.0 - s**2) ** beta)
+
+    def _flow(self, tab, u, pu, pd, area_scale):
+        u = u - self.shift
+        A = np.interp(u, self.grid, tab["A_eff"] * area_scale)
+        b, a, beta = (np.interp(u, self.grid, tab[k]) for k in ("b", "a", "beta"))
+        up, dn = np.maximum(pu, pd), np.minimum(pu, pd)
+        m = A * self.cd * self._psi(dn / up, b, a, beta) * up * np.sqrt(2.0 / (R_AIR * T_REF))
+        return np.where(pu >= pd, m, -m)
+
+    def simulate(self, scale_in, scale_ex):
+        from scipy.integrate import solve_ivp
+
+        # Integrate piecewise between command changes (the 100 Hz hold), like diffrax's jump_ts.
+        changes = np.flatnonzero(np.diff(self.u_hold) != 0) + 1
+        bounds = np.concatenate([[self.t[0]], self.t_hold[changes], [self.t[-1]]])
+        p, out = self.p0, np.empty_like(self.t)
+        for k in range(len(bounds) - 1):
+            t0, t1 = bounds[k], bounds[k + 1]
+            if t1 <= t0:
+                continue
+            u = float(self.u_hold[np.searchsorted(self.t_hold, t0 + 1e-12, side="right") - 1])
+
+            def rhs(t, y, u=u):
+                ps = np.interp(t, self.t, self.ps)
+                m_in = self._flow(self.tab_in, u, ps, y[0], scale_in)
+                m_ex = self._flow(self.tab_ex, u, y[0], P_ATM, scale_ex)
+                w = lambda m: np.where(m > 0, self.a_in, self.a_ex) * m
+                return [R_AIR * T_REF / self.V * (w(m_in) + w(-m_ex))]
+
+            sel = (self.t >= t0) & (self.t <= t1)
+            sol = solve_ivp(rhs, (t0, t1), [p], method="LSODA", t_eval=self.t[sel], rtol=1e-6, atol=1.0)
+            out[sel] = sol.y[0]
+            p = float(sol.y[0, -1]) if sol.y.shape[1] else p
+        return out
+
+
+def bench_scipy(quick=False):
+    from scipy.optimize import least_squares
+
+    rec = read_recording(DATA)
+    tests = SCIPY_TESTS[:2] if quick else SCIPY_TESTS
+    truth = thesis_circuit()
+    param = Parametrisation(truth, ("valve.A_eff",))
+    # Train exactly the entries the tests can inform; start them all at 0.7 x truth.
+    idx = sorted(set(np.concatenate([param.relevant("vessel", np.unique(inputs_from_test(rec.tests[t]).u_hold))
+                                     for t in tests])))
+    th_true = np.asarray(param.pack(truth))
+    th0 = th_true.copy()
+    th0[idx] += np.log(0.7)
+    start = param.unpack(jnp.asarray(th0), truth)
+    batches = make_windows(rec, tests, None, 100.0)
+    sig = 137.0
+    from kneeid.fit import _sigmas
+
+    sig = _sigmas(rec, tests)["p_vessel"]
+    t0 = time.perf_counter()
+    res = fit(start, rec, tests, ("valve.A_eff",), window=None, max_steps=30, log=lambda s: None,
+              window_states=False, table_prior=False)
+    kneeid_s = time.perf_counter() - t0
+    kneeid_loss = float(res.loss_history[-1])
+
+    models = [NumpyVessel(truth, rec.tests[t]) for t in tests]
+    names = param.names()
+    # Map the trained entries to (test's inlet/exhaust scale) per test.
+    def residuals(x):
+        th = th_true.copy()
+        th[idx] = x
+        scale = np.exp(th - th_true)
+        out = []
+        for m, tid in zip(models, tests):
+            ch = rec.tests[tid].attrs["channel"]
+            s_in = np.ones_like(m.grid)
+            s_ex = np.ones_like(m.grid)
+            for j, i in enumerate(idx):
+                path, k = names[i].split(".")[1], int(names[i].split("[")[1][:-1])
+                if path == f"{ch}_inlet":
+                    s_in[k] = scale[i]
+                elif path == f"{ch}_exhaust":
+                    s_ex[k] = scale[i]
+            p = m.simulate(s_in, s_ex)
+            y = rec.tests[tid].data["p_vessel"]
+            out.append(((p - y) / sig)[::2])
+        return np.concatenate(out)
+
+    trace = []
+    t_start = time.perf_counter()
+
+    def traced(x):
+        r = residuals(x)
+        trace.append((time.perf_counter() - t_start, 0.5 * float(r @ r)))
+        return r
+
+    sol = least_squares(traced, th0[idx], method="trf", jac="2-point", x_scale=1.0, xtol=1e-10, ftol=1e-10,
+                        max_nfev=400)
+    scipy_total = time.perf_counter() - t_start
+    target = kneeid_loss * 1.001
+    reach = next((t for t, f in trace if f <= target), None)
+    ref_final = float(sol.cost)
+    return {"tests": tests, "parameters": len(idx), "start": "A_eff x 0.7 on every trained entry",
+            "kneeid": {"seconds_including_compile": kneeid_s, "final_loss": kneeid_loss, "iterations": res.iterations},
+            "scipy": {"seconds_total": scipy_total, "final_loss": ref_final, "evaluations": len(trace),
+                      "seconds_to_kneeid_loss": reach, "method": "solve_ivp LSODA rtol 1e-6 atol 1 Pa, piecewise; "
+                      "least_squares trf, 2-point FD Jacobian"},
+            "speedup": (reach / kneeid_s) if reach else None,
+            "speedup_lower_bound": None if reach else scipy_total / kneeid_s,
+            "target": ">= 30x"}
+
+
+# ----------------------------------------------------------------------------- gradient, batching, rtf
+def _vessel_batch(rec, n):
+    ids = [t for t in rec.tests if rec.tests[t].configuration == "vessel"][:n]
+    return make_windows(rec, ids, None, 100.0)
+
+
+def bench_gradient():
+    rec = read_recording(DATA)
+    truth = thesis_circuit()
+    from kneeid.circuit import SolverSettings
+    from kneeid.fit import _sigmas, residual_function
+
+    out = {}
+    for label, ids, window in (("vessel, 8 tests", [t for t in rec.tests if rec.tests[t].configuration == "vessel"][:8], None),
+                               ("free rod, 2 friction tests in 1 s windows", ["friction_05", "friction_12"], 1.0)):
+        groups = ("valve.A_eff", "valve.b", "valve.beta") if window is None else ("friction", "cylinder.dead_volumes")
+        param = Parametrisation(truth, groups)
+        batches = make_windows(rec, ids, window, 100.0)
+        sig = _sigmas(rec, ids)
+        th = param.pack(truth)
+        r_rev = residual_function(param, truth, batches, sig, SolverSettings(adjoint="recursive"))
+        loss = jax.jit(lambda x: 0.5 * jnp.sum(r_rev(x) ** 2))
+        vg = jax.jit(jax.value_and_grad(lambda x: 0.5 * jnp.sum(r_rev(x) ** 2)))
+        t_f = _timeit(lambda: jax.block_until_ready(loss(th)))
+        t_g = _timeit(lambda: jax.block_until_ready(vg(th)))
+        out[label] = {"parameters": int(th.shape[0]), "loss_s": t_f, "value_and_grad_s": t_g, "ratio": t_g / t_f,
+                      "target": "<= 5x"}
+    return out
+
+
+def bench_batching(quick=False):
+    truth = thesis_circuit()
+    proto = {p.test_id: p for p in dynamic_protocols()}["vessel_sine_2Hz"]
+    t = np.arange(0, 1.0, 5e-3)
+    th = np.arange(0, 1.0, 1e-2)
+    rng = np.random.default_rng(0)
+    single = jax.jit(lambda c, i: truth.simulate("vessel", i).signals["p_vessel"])
+    vm = jax.jit(jax.vmap(lambda i: truth.simulate("vessel", i).signals["p_vessel"]))
+    rows = []
+    for n in ((1, 4, 16, 64) if quick else (1, 4, 16, 64, 256)):
+        ins = [make_inputs(t, command({**proto.signal, "amplitude": float(a)}, th), th, np.full(t.shape, 7e5),
+                           initial=(float(p0), P_ATM, 0.0), channel=0, volume=4e-4)
+               for a, p0 in zip(rng.uniform(1.0, 3.0, n), rng.uniform(1.5e5, 6e5, n))]
+        batch, _ = stack(ins)
+        t_b = _timeit(lambda: jax.block_until_ready(vm(batch)), repeats=2)
+        t_s = _timeit(lambda: [jax.block_until_ready(single(truth, i)) for i in ins], repeats=2)
+        rows.append({"N": n, "batched_per_test_s": t_b / n, "single_per_test_s": t_s / n, "ratio_batched_over_single": t_b / t_s})
+    return {"rows": rows, "test": "vessel, 1 s of the 2 Hz sine, random amplitude and start", "target": "ratio <= 1"}
+
+
+def bench_rtf():
+    truth = thesis_circuit()
+    protos = {p.test_id: p for p in dynamic_protocols()}
+    out = {}
+    for conf, pid in (("vessel", "vessel_sine_2Hz"), ("cylinder_fixed", "fixed_rod_sine_2Hz"),
+                      ("cylinder_free", "free_rod_sine_2Hz")):
+        p = protos[pid]
+        t = np.arange(0, p.duration, 1e-3)
+        th = np.arange(0, p.duration, 1e-2)
+        inp = make_inputs(t, command(p.signal, th), th, np.full(t.shape, 7e5), initial=p.initial, channel=0,
+                          volume=4e-4)
+        f = jax.jit(lambda i, conf=conf: truth.simulate(conf, i))
+        run = _timeit(lambda: jax.block_until_ready(f(inp).signals))
+        out[conf] = {"simulated_s": p.duration, "run_s": run, "real_time_factor": p.duration / run,
+                     "steps": int(f(inp).num_steps), "target": ">= 1000"}
+    t = np.arange(0, 10.0, 1e-3)
+    inp = make_inputs(t, np.array([5.0]), np.array([0.0]), np.full(t.shape, 7e5), x_drive=0.05 * np.sin(2 * np.pi * 0.5 * t),
+                      p_A_drive=np.full(t.shape, 5e5), p_B_drive=np.full(t.shape, P_ATM), piston_area=4.9e-4)
+    f = jax.jit(lambda i: truth.simulate("cylinder_driven", i))
+    run = _timeit(lambda: jax.block_until_ready(f(inp).signals))
+    out["cylinder_driven"] = {"simulated_s": 10.0, "run_s": run, "real_time_factor": 10.0 / run, "target": ">= 1000"}
+    return out
+
+
+_COLD = """
+import time, jax
+jax.config.update("jax_enable_x64", True)
+t0 = time.perf_counter()
+import numpy as np
+from kneeid import make_inputs, thesis_circuit
+c = thesis_circuit()
+t = np.arange(0, 2.0, 1e-3); th = np.arange(0, 2.0, 1e-2)
+inp = make_inputs(t, 5 + 2.5 * np.sin(4 * np.pi * th), th, np.full(t.shape, 7e5), initial=(2e5, 1e5, 0.0), volume=4e-4)
+f = jax.jit(lambda i: c.simulate("vessel", i))
+t1 = time.perf_counter(); jax.block_until_ready(f(inp).signals); first = time.perf_counter() - t1
+t1 = time.perf_counter(); jax.block_until_ready(f(inp).signals); second = time.perf_counter() - t1
+print(first, second)
+"""
+
+
+def bench_coldstart():
+    out = {}
+    with tempfile.TemporaryDirectory() as cache:
+        for label, env in (("no cache", {}), ("persistent cache, first process", {"JAX_COMPILATION_CACHE_DIR": cache}),
+                           ("persistent cache, second process", {"JAX_COMPILATION_CACHE_DIR": cache})):
+            e = {**os.environ, **env, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+                 "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+            p = subprocess.run([sys.executable, "-c", _COLD], capture_output=True, text=True, env=e, timeout=600)
+            first, second = map(float, p.stdout.split())
+            out[label] = {"compile_plus_first_run_s": first, "run_s": second, "ratio": first / second}
+    return out
+
+
+def markdown(rep):
+    L = ["# kneeid benchmarks", "", f"Machine: {rep['machine']}; {rep['date']}.", ""]
+    if "scipy" in rep:
+        s = rep["scipy"]
+        sp = f"{s['speedup']:.1f}x" if s["speedup"] else f">= {s['speedup_lower_bound']:.1f}x (SciPy never reached kneeid's loss)"
+        L += ["## kneeid vs SciPy (same fit, same start)", "",
+              f"{s['parameters']} areas on {len(s['tests'])} vessel tests. kneeid: {s['kneeid']['seconds_including_compile']:.1f} s "
+              f"(including compilation) to loss {s['kneeid']['final_loss']:.6g}; SciPy: {s['scipy']['seconds_to_kneeid_loss'] or float('nan'):.1f} s "
+              f"to the same loss ({s['scipy']['evaluations']} residual evaluations, final {s['scipy']['final_loss']:.6g}). "
+              f"Speed-up **{sp}** (target {s['target']}).", ""]
+    if "gradient" in rep:
+        L += ["## Value-and-gradient over loss", "", "| problem | parameters | loss (s) | value+grad (s) | ratio (target <= 5) |", "|---|---|---|---|---|"]
+        for k, v in rep["gradient"].items():
+            L.append(f"| {k} | {v['parameters']} | {v['loss_s']:.3f} | {v['value_and_grad_s']:.3f} | {v['ratio']:.2f} |")
+        L.append("")
+    if "batching" in rep:
+        L += ["## Batching", "", f"{rep['batching']['test']}.", "", "| N | batched per test (ms) | single per test (ms) | ratio (target <= 1) |", "|---|---|---|---|"]
+        for r in rep["batching"]["rows"]:
+            L.append(f"| {r['N']} | {1e3 * r['batched_per_test_s']:.2f} | {1e3 * r['single_per_test_s']:.2f} | {r['ratio_batched_over_single']:.2f} |")
+        L.append("")
+    if "rtf" in rep:
+        L += ["## Real-time factor (one CPU core per simulation)", "", "| configuration | simulated (s) | run (s) | RTF (target >= 1000) |", "|---|---|---|---|"]
+        for k, v in rep["rtf"].items():
+            L.append(f"| {k} | {v['simulated_s']:.1f} | {v['run_s']:.4f} | {v['real_time_factor']:.0f} |")
+        L.append("")
+    if "coldstart" in rep:
+        L += ["## Cold start", "", "| case | compile + first run (s) | run (s) | ratio |", "|---|---|---|---|"]
+        for k, v in rep["coldstart"].items():
+            L.append(f"| {k} | {v['compile_plus_first_run_s']:.2f} | {v['run_s']:.4f} | {v['ratio']:.0f} |")
+        L.append("")
+    return "\n".join(L) + "\n"
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs="*", default=["rtf", "gradient", "batching", "coldstart", "scipy"])
+    ap.add_argument("--quick", action="store_true", help="smaller problems (for a smoke test)")
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    a = ap.parse_args()
+    import platform
+
+    rep = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, "
+                      f"{jax.devices()[0].platform}", "date": time.strftime("%Y-%m-%d %H:%M")}
+    fns = {"rtf": bench_rtf, "gradient": bench_gradient, "batching": lambda: bench_batching(a.quick),
+           "coldstart": bench_coldstart, "scipy": lambda: bench_scipy(a.quick)}
+    for k in a.only:
+        print(f"benchmark {k} ...", flush=True)
+        rep[k] = fns[k]()
+        print(json.dumps(rep[k], indent=1), flush=True)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, text in (("report.json", json.dumps(rep, indent=1)), ("report.md", markdown(rep))):
+        tmp = out / (name + ".tmp")
+        tmp.write_text(text)
+        tmp.replace(out / name)
+    print(f"wrote {out / 'report.md'}")
+
+
+if __name__ == "__main__":
+    main()

@@ -215,6 +215,10 @@ class Parametrisation:
                 Q += w * np.outer(d, d)
         return Q
 
+    def signature(self) -> tuple:
+        """Hashable description of the parametrisation (leaves, kinds, scales, masks)."""
+        return tuple((lf.name, lf.kind, lf.scale, np.asarray(lf.mask).tobytes()) for lf in self.leaves)
+
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Box bounds of theta (-inf / inf where unbounded), for projected steps."""
         lo, hi = [], []
@@ -369,6 +373,19 @@ def solve_report(param, base, batches, settings, theta) -> list[dict]:
     return bad
 
 
+_SIMULATORS: dict = {}
+
+
+def _batched_simulator(conf: str, settings: SolverSettings):
+    """One jitted, vmapped simulator per configuration and solver settings, kept for the
+    process: the circuit is an argument, not a constant, so new parameters (every stage of a
+    fit, every model of a comparison) reuse the compiled code for batches of equal shape."""
+    key = (conf, settings.solver, settings.rtol, settings.atol, settings.dt0, settings.max_steps, settings.adjoint)
+    if key not in _SIMULATORS:
+        _SIMULATORS[key] = jax.jit(jax.vmap(lambda c, i: c.simulate(conf, i, settings), in_axes=(None, 0)))
+    return _SIMULATORS[key]
+
+
 def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSettings(), log=None,
                    devices=None) -> dict:
     """Whole-test simulations (no windows): test id -> signals (NumPy). Tests of one
@@ -396,8 +413,7 @@ def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSe
             batch, _ = shard(batch, devices)
         duration = float(jnp.max(batch.t[:, -1] - batch.t[:, 0]))
         settings = dataclasses.replace(settings, max_steps=max(settings.max_steps, int(20_000 * duration)))
-        run = jax.jit(jax.vmap(lambda c, i: c.simulate(conf, i, settings), in_axes=(None, 0)))
-        sims = run(circuit, batch)
+        sims = _batched_simulator(conf, settings)(circuit, batch)
         for k, tid in enumerate(ids):
             n = len(rec.tests[tid])
             out[tid] = {name: np.asarray(v[k])[:n] for name, v in sims.signals.items()}
@@ -493,8 +509,9 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
         full, history, it, converged, _ = lmz.run(full, it if done else max_steps, log, checkpoint, names, history,
                                                   it, lam)
         converged = was_converged if done else converged
-        theta = full[:P]
         f, A, g = lmz.normal_equations(full, prior=False)
+        full = lmz.fill_from_prior(full, A)
+        theta = full[:P]
         failures = lmz.failures
         stderr, undetermined = _stderr_from_normal(A[:P, :P], 2 * f, n_res, param.names())
         return FitResult(param.unpack(theta, base), np.asarray(theta), param.names(), history, it, converged,
@@ -595,19 +612,40 @@ def _state_prior_sd(conf: str, sigmas: dict, dt: float, k: float = 3.0) -> np.nd
     return k * np.array([p1, p2, sx, sv])
 
 
-def _window_residual(param, base, conf, settings, sigmas, names, P):
-    """Residual of one window; its initial state is the measured one plus the window's own
-    re-estimated correction theta_ext[local] (multiple shooting with free window states)."""
+_WINDOW_FNS: dict = {}
+
+
+def _window_functions(param, conf, settings, names, P):
+    """(jacobian, residual) of a batch of windows, jitted and vmapped, cached for the process
+    by parametrisation signature, configuration, solver settings and signals: the circuit and
+    the noise levels are arguments, so later stages and models reuse the compiled code.
+
+    A window's initial state is the measured one plus its own re-estimated correction
+    theta_ext[local] (multiple shooting with free window states)."""
+    key = (param.signature(), conf, settings.solver, settings.rtol, settings.atol, settings.dt0,
+           settings.max_steps, settings.adjoint, tuple(names), P)
+    if key in _WINDOW_FNS:
+        return _WINDOW_FNS[key]
     n_loc = _N_STATES[conf]
     scale = jnp.asarray(_STATE_SCALE[:n_loc])
 
-    def r(theta_ext, inputs, targets, mask, local):
+    def r(theta_ext, base, sig, inputs, targets, mask, local):
         c = param.unpack(theta_ext[:P], base)
         init = inputs.initial.at[:n_loc].add(scale * theta_ext[local])
         sim = c.simulate(conf, eqx.tree_at(lambda i: i.initial, inputs, init), settings)
-        res = jnp.concatenate([jnp.where(mask, (sim.signals[k] - targets[k]) / sigmas[k], 0.0) for k in names])
+        res = jnp.concatenate([jnp.where(mask, (sim.signals[k] - targets[k]) / sig[k], 0.0) for k in names])
         return res, sim.result
-    return r
+
+    def block(theta_ext, base, sig, inputs, targets, mask, index, loc):
+        sub = theta_ext[index]
+        f = lambda s: r(theta_ext.at[index].set(s), base, sig, inputs, targets, mask, loc)
+        (res, code), J = f(sub), jax.jacfwd(lambda s: f(s)[0])(sub)
+        return res, J, code
+
+    fns = (jax.jit(jax.vmap(block, in_axes=(None, None, None, 0, 0, 0, 0, 0))),
+           jax.jit(jax.vmap(r, in_axes=(None, None, None, 0, 0, 0, 0))))
+    _WINDOW_FNS[key] = fns
+    return fns
 
 
 class SparseLM:
@@ -616,13 +654,16 @@ class SparseLM:
     Each window depends on a small subset of theta (its command levels' table entries plus the
     global leaves of its configuration, :meth:`Parametrisation.relevant`); its Jacobian block
     is computed by forward-mode autodiff through diffrax over that subset only (``vmap`` over
-    the windows of a batch) and scattered into the full normal equations J^T J, J^T r. The
-    step solves (J^T J + lambda (diag J^T J + 1e-9 max diag)) delta = -J^T r and is accepted
-    only if the loss decreases (lambda / 3), else lambda * 4."""
+    the windows of a batch) and scattered into the full normal equations J^T J, J^T r (plus
+    the window-state and table-smoothness priors). The step solves (J^T J + lambda (diag J^T J
+    + 1e-9 max diag)) delta = -J^T r over the free entries (box-bounded entries on a bound whose
+    descent points outward are held), is projected onto the box, and is accepted when the loss
+    decreases; lambda follows Nielsen's gain-ratio rule."""
 
     def __init__(self, param: Parametrisation, base: Circuit, batches: list[WindowBatch], sigmas: dict,
                  settings: SolverSettings, window_states: bool = True, table_prior: bool = True):
         self.param, self.base, self.batches = param, base, batches
+        self.sig = {k: jnp.asarray(v) for k, v in sigmas.items()}
         self.P = int(param.offsets[-1])
         self.lower, self.upper = param.bounds()
         fwd = dataclasses.replace(settings, adjoint="forward")
@@ -661,16 +702,7 @@ class SparseLM:
             b.index = np.stack([np.concatenate([g, r]) for g, r in zip(glob, rows)]).astype(int)
             local = jnp.asarray(np.stack(rows).astype(int))
             names = sorted(b.targets)
-            r = _window_residual(param, base, b.configuration, fwd, sigmas, names, self.P)
-
-            def block(theta_ext, inputs, targets, mask, index, loc, r=r):
-                sub = theta_ext[index]
-                f = lambda s: r(theta_ext.at[index].set(s), inputs, targets, mask, loc)
-                (res, code), J = f(sub), jax.jacfwd(lambda s: f(s)[0])(sub)
-                return res, J, code
-
-            jac = jax.jit(jax.vmap(block, in_axes=(None, 0, 0, 0, 0, 0)))
-            res = jax.jit(jax.vmap(r, in_axes=(None, 0, 0, 0, 0)))
+            jac, res = _window_functions(param, b.configuration, fwd, names, self.P)
             tg = {k: jnp.asarray(b.targets[k]) for k in names}
             mask = jnp.asarray(b.mask)
             self.fns.append((jac, res, tg, mask, jnp.asarray(b.index), local))
@@ -691,6 +723,22 @@ class SparseLM:
             self.failures.append({"test": b.test_ids[w], "window": b.window_ids[w], "solver": why})
         self.active[k] = self.active[k] & ~bad
 
+    def fill_from_prior(self, theta, A_data):
+        """Set the entries the data do not inform (no curvature in ``A_data``) to the
+        minimiser of the smoothness prior given the others: Q_uu theta_u = -Q_ud theta_d
+        (e.g. log-linear interpolation between visited table entries). The optimiser leaves
+        them unconverged, since they hardly change the loss."""
+        th = np.asarray(theta).copy()
+        d = np.diag(A_data)[:self.P]
+        und = (d <= 1e-14 * max(d.max(initial=0.0), 1e-300)) & (np.diag(self.Q) > 0)
+        if not und.any():
+            return theta
+        Quu = self.Q[np.ix_(und, und)]
+        rhs = -self.Q[np.ix_(und, ~und)] @ th[:self.P][~und]
+        sol = np.linalg.lstsq(Quu, rhs, rcond=None)[0]
+        th[:self.P][und] = np.clip(sol, self.lower[und], self.upper[und])
+        return jnp.asarray(th)
+
     def _prior(self, theta) -> float:
         th = np.asarray(theta)
         loc = th[self.P:self.P + self.L]
@@ -703,7 +751,7 @@ class SparseLM:
         te = jnp.concatenate([theta, jnp.zeros(1)])
         total = self._prior(theta)
         for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
-            r, codes = res(te, b.inputs, tg, mask, local)
+            r, codes = res(te, self.base, self.sig, b.inputs, tg, mask, local)
             r, codes = np.asarray(r), np.asarray(codes)
             act = self.active[k]
             if np.any(act & ((codes != 0) | ~np.all(np.isfinite(r), axis=1))):
@@ -727,7 +775,7 @@ class SparseLM:
             jtj[:self.P, :self.P] += self.Q
             jtr[:self.P] += self.Q @ np.asarray(theta)[:self.P]
         for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
-            r, J, codes = jac(te, b.inputs, tg, mask, index, local)
+            r, J, codes = jac(te, self.base, self.sig, b.inputs, tg, mask, index, local)
             r, J, idx, codes = np.asarray(r), np.asarray(J), np.asarray(index), np.asarray(codes)
             bad = (codes != 0) | ~np.all(np.isfinite(r), axis=1) | ~np.all(np.isfinite(J), axis=(1, 2))
             if np.any(bad & self.active[k]):

@@ -63,9 +63,11 @@ def test_joint_fit_recovers_perturbed_orifice_areas(vessel_rec, tmp_path):
         got = float(getattr(res.circuit.valve, path).A_eff[idx])
         want = float(getattr(truth.valve, path).A_eff[idx])
         assert got == pytest.approx(want, rel=0.03), (path, idx)
-    # Entries no test visits are reported as undetermined and left at their start values.
+    # Entries no test visits are reported as undetermined; the smoothness prior fills them
+    # from the determined neighbours (here log-linearly between entries 35 and 50).
     assert any("A_inlet.A_eff[45]" in n for n in res.undetermined)
-    assert float(res.circuit.valve.A_inlet.A_eff[45]) == pytest.approx(0.65 * float(truth.valve.A_inlet.A_eff[45]))
+    a = {k: np.log(float(res.circuit.valve.A_inlet.A_eff[k])) for k in (35, 45, 50)}
+    assert a[45] == pytest.approx(a[35] + (10 / 15) * (a[50] - a[35]), abs=2e-3)
     assert (tmp_path / "ck.npz").exists()
 
 

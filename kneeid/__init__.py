@@ -14,6 +14,12 @@ from .flow import (DISCHARGE_COEFFICIENTS, FLOW_FUNCTIONS, AbstractDischargeCoef
                    PugiCd, TheoreticalFlow, effective_area, orifice_mass_flow, sonic_conductance)
 from .friction import AbstractFriction, StribeckBranch, StribeckFriction, thesis_friction
 from .tube import transport_delay, tube_volume
+from .recording import Recording, RecordingError, Test, read_recording, write_recording
+from .fit import FitResult, Parametrisation, SparseLM, fit, metrics, simulate_tests
+from .classic import (choked_slope_area, exponential_discharge_area, fit_stribeck, friction_map,
+                      initial_friction_from_map)
+from .compare import FlowComparison, compare_flow
+from .rig import VirtualRig
 from .valve import PATHS, U_GRID, OrificeTable, Valve, geometric_valve, thesis_valve
 
 __version__ = "0.1.0"

@@ -966,7 +966,9 @@ def _write_json(path: Path, doc: dict):
 
 STAGES = {
     "orifice": (("valve.A_eff", "valve.b", "valve.a", "valve.beta"), ("vessel",)),
-    "cylinder": (("friction", "cylinder.dead_volumes"), ("cylinder_free", "cylinder_fixed")),
+    # The cylinder tests also inform the table areas at their commands (near neutral, between
+    # the orifice tests' levels), which the orifice stage leaves least certain.
+    "cylinder": (("friction", "cylinder.dead_volumes", "valve.A_eff"), ("cylinder_free", "cylinder_fixed")),
     "joint": (("valve.A_eff", "valve.b", "valve.beta", "valve.u_neutral", "friction", "cylinder.dead_volumes"),
               ("vessel", "cylinder_free", "cylinder_fixed")),
 }
@@ -1013,8 +1015,13 @@ def run_fit_cli(args):
             stages_run.append({"stage": "friction_map", "groups": ["friction"], "tests": ids, "iterations": 0,
                                "converged": True, "seconds": 0.0, "report": rep})
         log(f"stage {stage}: groups {', '.join(groups)} on {len(ids)} tests")
-        res = fit(circuit, rec, ids, groups, window=args.window, max_steps=args.max_steps if stage != "joint" else max(1, args.max_steps // 3),
-                  checkpoint=out / f"checkpoint_{stage}.npz", log=log, window_init=states)
+        # The table smoothness prior (and its fill-in of unvisited entries) belongs to the stage
+        # that identifies the tables; later stages start from complete tables and must not
+        # re-smooth entries their own tests do not visit.
+        res = fit(circuit, rec, ids, groups, window=args.window,
+                  max_steps=args.max_steps if stage != "joint" else max(1, args.max_steps // 3),
+                  checkpoint=out / f"checkpoint_{stage}.npz", log=log, window_init=states,
+                  table_prior=(stage == "orifice"))
         circuit = res.circuit
         states.update(res.window_states)
         trained |= set(groups)

@@ -81,8 +81,10 @@ def test_killed_fit_resumes_to_the_same_result(tmp_path):
     assert ref.returncode == 0, ref.stderr
     out = tmp_path / "run"
     ck = out / "checkpoint_orifice.npz"
+    # A child started from a background job inherits SIGINT ignored (and Python then installs
+    # no KeyboardInterrupt handler): restore the default, as in an interactive shell.
     p = subprocess.Popen([sys.executable, *base, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True)
+                         text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert _wait_for_checkpoint(p, ck, 1)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=300)

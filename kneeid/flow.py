@@ -123,8 +123,11 @@ def _ellipse_psi(r, b, a, beta, band, width):
     """psi_choked * (1 - ((r - b)/(a - b))^2)^beta for b < r <= a, psi_choked for r <= b and
     0 for r > a: Eq 4.19 with the square restored (errata item 1), regularised near ``a``."""
     b = jnp.asarray(b, dtype=float)
-    # a lies in (b, 1]: a > 1 would give flow at equal pressures.
-    a = jnp.clip(jnp.asarray(a, dtype=float), b + 1e-4, 1.0)
+    # a lies in (b, 1]: a > 1 would give flow at equal pressures. Clipped in value with the
+    # gradient passed straight through, so that at a = 1 (most tables' large openings) the
+    # derivative is the one-sided one from inside, not the half that a plain clip gives.
+    a = jnp.asarray(a, dtype=float)
+    a = a + jax.lax.stop_gradient(jnp.clip(a, b + 1e-4, 1.0) - a)
     band = jnp.minimum(band, 0.25 * (a - b))
 
     def raw(rr):

@@ -156,5 +156,11 @@ def test_flow_gradients_match_finite_differences(flow, name, r, b, a, beta, h):
     g_scale = np.max(np.abs(np.asarray(jax.grad(m)(jnp.array([0.6, 0.3, 1.0, 0.7, 2.0])))))
     for i in range(5):
         e = jnp.zeros(5).at[i].set(1.0)
-        fd = float(central_difference(lambda s: m(theta + s * e), 0.0, h))
+        if i == 2 and a >= 1.0:
+            # a = 1 is the parameter's upper bound: the gradient is the one-sided derivative
+            # from inside (what a projected optimiser needs), so compare with a backward
+            # difference.
+            fd = float((m(theta) - m(theta - h * e)) / h)
+        else:
+            fd = float(central_difference(lambda s: m(theta + s * e), 0.0, h))
         assert abs(g[i] - fd) <= 1e-3 * max(abs(fd), g_scale), (name, i, g[i], fd)

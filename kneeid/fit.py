@@ -1031,7 +1031,8 @@ def run_fit_cli(args):
                            "standard_errors": dict(zip(res.names, (res.stderr.tolist() if res.stderr is not None else [])))})
         if res.undetermined:
             log(f"  warning: {len(res.undetermined)} parameters are not determined by these tests "
-                f"(held at their start values), e.g. {', '.join(res.undetermined[:4])}")
+                f"({'filled from neighbouring table entries' if stage == 'orifice' else 'held at their start values'}"
+                f"), e.g. {', '.join(res.undetermined[:4])}")
     log("simulating every test with the fitted parameters")
     sims = simulate_tests(circuit, rec, [t for t in rec.tests if rec.tests[t].configuration != "cylinder_driven"], log=log)
     m = metrics(rec, sims)

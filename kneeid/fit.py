@@ -195,11 +195,11 @@ class Parametrisation:
     _SMOOTH_SD = {"log": 0.5, "clip_b": 1.0, "clip_a": 1.0, "clip01": 1.0}
 
     def smoothness_matrix(self) -> np.ndarray:
-        """Q (P x P) of the table smoothness prior 1/2 theta^T Q theta = 1/2 sum ((theta_{k-1}
-        - 2 theta_k + theta_{k+1}) / sd)^2 over neighbouring open entries of each trained
-        table. It is weak against any data (data curvatures are 1e3-1e8 in these units) and
-        fills the entries no test visits from their neighbours, instead of leaving them at an
-        arbitrary start (they are still reported undetermined)."""
+        """Q (P x P) of the table smoothness prior 1/2 d^T Q d = 1/2 sum ((d_{k-1} - 2 d_k +
+        d_{k+1}) / sd)^2 over neighbouring open entries of each trained table, d the correction
+        to the start (:class:`SparseLM`). It is weak against any data (data curvatures are
+        1e3-1e8 in these units) and carries the neighbours' corrections into the entries no
+        test visits (they are still reported undetermined)."""
         P = int(self.offsets[-1])
         Q = np.zeros((P, P))
         for lf, off, n in zip(self.leaves, self.offsets[:-1], self.sizes):
@@ -692,6 +692,9 @@ class SparseLM:
         self.prior_w = (_STATE_SCALE[[_state_index(n) for n in self.local_names]]
                         / np.asarray(prior_sd, float)) ** 2 if self.L else np.zeros(0)
         self.Q = param.smoothness_matrix() if table_prior else np.zeros((self.P, self.P))
+        #: The prior is on the smoothness of the correction to the start tables, so a good start
+        #: (the thesis tables) is kept where the data say nothing.
+        self.theta0 = np.concatenate([np.asarray(param.pack(base)), np.zeros(self.L)])
         dummy = self.P + self.L
         self.fns = []
         for b, rows in zip(batches, locals_):
@@ -725,10 +728,11 @@ class SparseLM:
 
     def fill_from_prior(self, theta, A_data):
         """Set the entries the data do not inform (no curvature in ``A_data``) to the
-        minimiser of the smoothness prior given the others: Q_uu theta_u = -Q_ud theta_d
-        (e.g. log-linear interpolation between visited table entries). The optimiser leaves
-        them unconverged, since they hardly change the loss."""
-        th = np.asarray(theta).copy()
+        minimiser of the smoothness prior given the others: with corrections d = theta -
+        theta_start, Q_uu d_u = -Q_ud d_d (the start table plus a log-linear interpolation of
+        the neighbours' corrections). The optimiser leaves them unconverged, since they hardly
+        change the loss."""
+        th = np.asarray(theta).copy() - self.theta0
         d = np.diag(A_data)[:self.P]
         und = (d <= 1e-14 * max(d.max(initial=0.0), 1e-300)) & (np.diag(self.Q) > 0)
         if not und.any():
@@ -736,13 +740,15 @@ class SparseLM:
         Quu = self.Q[np.ix_(und, und)]
         rhs = -self.Q[np.ix_(und, ~und)] @ th[:self.P][~und]
         sol = np.linalg.lstsq(Quu, rhs, rcond=None)[0]
-        th[:self.P][und] = np.clip(sol, self.lower[und], self.upper[und])
+        th[:self.P][und] = sol
+        th = th + self.theta0
+        th[:self.P] = np.clip(th[:self.P], self.lower, self.upper)
         return jnp.asarray(th)
 
     def _prior(self, theta) -> float:
         th = np.asarray(theta)
         loc = th[self.P:self.P + self.L]
-        glob = th[:self.P]
+        glob = th[:self.P] - self.theta0[:self.P]
         return 0.5 * float(np.sum(self.prior_w * loc**2)) + 0.5 * float(glob @ self.Q @ glob)
 
     def loss(self, theta) -> float:
@@ -773,7 +779,7 @@ class SparseLM:
             jtj[loc, loc] += np.diag(self.prior_w)
             jtr[loc] += self.prior_w * np.asarray(theta)[loc]
             jtj[:self.P, :self.P] += self.Q
-            jtr[:self.P] += self.Q @ np.asarray(theta)[:self.P]
+            jtr[:self.P] += self.Q @ (np.asarray(theta)[:self.P] - self.theta0[:self.P])
         for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
             r, J, codes = jac(te, self.base, self.sig, b.inputs, tg, mask, index, local)
             r, J, idx, codes = np.asarray(r), np.asarray(J), np.asarray(index), np.asarray(codes)

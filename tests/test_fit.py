@@ -63,11 +63,13 @@ def test_joint_fit_recovers_perturbed_orifice_areas(vessel_rec, tmp_path):
         got = float(getattr(res.circuit.valve, path).A_eff[idx])
         want = float(getattr(truth.valve, path).A_eff[idx])
         assert got == pytest.approx(want, rel=0.03), (path, idx)
-    # Entries no test visits are reported as undetermined; the smoothness prior fills them
-    # from the determined neighbours (here log-linearly between entries 35 and 50).
+    # Entries no test visits are reported as undetermined; the smoothness prior carries the
+    # correction found at the visited neighbours (35 and 50, both x 1/0.65 here) into them, so
+    # the uniformly scaled start table comes back to the truth there too.
     assert any("A_inlet.A_eff[45]" in n for n in res.undetermined)
-    a = {k: np.log(float(res.circuit.valve.A_inlet.A_eff[k])) for k in (35, 45, 50)}
-    assert a[45] == pytest.approx(a[35] + (10 / 15) * (a[50] - a[35]), abs=2e-3)
+    d = {k: np.log(float(res.circuit.valve.A_inlet.A_eff[k]) / float(start.valve.A_inlet.A_eff[k])) for k in (35, 45, 50)}
+    assert d[45] == pytest.approx(d[35] + (10 / 15) * (d[50] - d[35]), abs=2e-3)
+    assert float(res.circuit.valve.A_inlet.A_eff[45]) == pytest.approx(float(truth.valve.A_inlet.A_eff[45]), rel=0.03)
     assert (tmp_path / "ck.npz").exists()
 
 

@@ -4,7 +4,6 @@ import json
 import subprocess
 import sys
 
-import pytest
 
 from kneeid.cli import main
 

@@ -136,7 +136,9 @@ class Circuit(eqx.Module):
     """The A/P circuit: valve, cylinder, friction, heat transfer and vessel.
 
     Trainable leaves: the valve's tables, Cd and neutral command; the cylinder's dead volumes;
-    the friction parameters; the vessel's dead volume (see ``kneeid.fit`` for selection).
+    the friction parameters; the vessel's dead volume; the parameters of any ``effects``
+    (candidate physics of :mod:`kneeid.effects`, empty for the thesis model; see
+    ``kneeid.fit`` for selection).
     """
 
     valve: Valve
@@ -144,25 +146,69 @@ class Circuit(eqx.Module):
     friction: AbstractFriction
     heat: HeatTransfer
     vessel: Vessel
+    effects: tuple = ()
+
+    def _n_base(self, configuration: str) -> int:
+        return {"vessel": 1, "cylinder_fixed": 2}.get(configuration, 4 + self.friction.n_states)
+
+    def _effect_sizes(self, configuration: str) -> list[int]:
+        return [e.n_states(configuration) for e in self.effects]
+
+    def _split_effects(self, configuration: str, state: Array) -> list[Array]:
+        out, i = [], self._n_base(configuration)
+        for n in self._effect_sizes(configuration):
+            out.append(state[i:i + n])
+            i += n
+        return out
 
     def _scale(self, configuration: str) -> Array:
         nz = self.friction.n_states
         if configuration == "vessel":
-            return jnp.array([_P_SCALE])
-        if configuration == "cylinder_fixed":
-            return jnp.array([_P_SCALE, _P_SCALE])
-        return jnp.concatenate([jnp.array([_P_SCALE, _P_SCALE, _X_SCALE, _V_SCALE]), jnp.ones(nz)])
+            base = jnp.array([_P_SCALE])
+        elif configuration == "cylinder_fixed":
+            base = jnp.array([_P_SCALE, _P_SCALE])
+        else:
+            base = jnp.concatenate([jnp.array([_P_SCALE, _P_SCALE, _X_SCALE, _V_SCALE]), jnp.ones(nz)])
+        return jnp.concatenate([base] + [e.state_scale(configuration) for e in self.effects])
 
     def initial_state(self, configuration: str, inputs: TestInputs) -> Array:
         if configuration == "vessel":
-            return inputs.initial[:1]
-        if configuration == "cylinder_fixed":
-            return inputs.initial[:2]
-        return jnp.concatenate([inputs.initial[:4], self.friction.initial_state()])
+            base = inputs.initial[:1]
+        elif configuration == "cylinder_fixed":
+            base = inputs.initial[:2]
+        else:
+            base = jnp.concatenate([inputs.initial[:4], self.friction.initial_state()])
+        ctx = {"u": inputs.command(inputs.t[0]), "v": inputs.initial[3]}
+        return jnp.concatenate([base] + [e.initial_state(configuration, ctx) for e in self.effects])
 
-    def rates(self, configuration: str, t, state: Array, inputs: TestInputs) -> Array:
+    def prepare(self, inputs: TestInputs) -> dict:
+        """What the effects compute once per simulation (``AbstractEffect.prepare``)."""
+        return {id(e): e.prepare(inputs) for e in self.effects}
+
+    def friction_force(self, v, z, x, p_a, p_b, z_effects=(), effects=None) -> Array:
+        """Friction force (N) of Eq 4.8 with the friction hooks of ``effects`` (default: those
+        of this circuit that act on a free or driven rod) applied; ``z_effects`` their states."""
+        if effects is None:
+            effects = [e for e in self.effects if "cylinder_free" in e.configurations or "cylinder_driven" in e.configurations]
+        if not effects:
+            return self.friction.force(v, z, x, p_a, p_b)
+        ctx = {"v": v, "x": x, "p_A": p_a, "p_B": p_b, "stroke": self.cylinder.stroke,
+               "friction_model": self.friction}
+        scale = 1.0
+        for e in effects:
+            scale = scale * e.friction_scale(ctx)
+        ctx["friction_scale"] = scale
+        f = scale * self.friction.force(v, z, x, p_a, p_b)
+        for e, ze in zip(effects, z_effects):
+            f = e.friction(f, ze, ctx)
+        return f
+
+    def rates(self, configuration: str, t, state: Array, inputs: TestInputs, aux: dict | None = None) -> Array:
         """Time derivative of the (unscaled) state: [p] for the vessel, [p_A, p_B] with the rod
-        fixed, [p_A, p_B, x, v, z...] for the free rod (Pa/s, m/s, m/s^2)."""
+        fixed, [p_A, p_B, x, v, z...] for the free rod (Pa/s, m/s, m/s^2), followed by the
+        states of the effects (``kneeid.effects``), if any."""
+        if self.effects:
+            return self._rates_with_effects(configuration, t, state, inputs, aux)
         u = inputs.command(t)
         p_s = inputs.supply(t)
         if configuration == "vessel":
@@ -191,6 +237,92 @@ class Circuit(eqx.Module):
         dz = self.friction.state_rate(v, z, x, p_a, p_b)
         return jnp.concatenate([jnp.stack([dp_a, dp_b, v, acc]), dz])
 
+    def _rates_with_effects(self, configuration: str, t, state: Array, inputs: TestInputs, aux=None) -> Array:
+        """:meth:`rates` with the effects' hooks, in the order documented in ``kneeid.effects``."""
+        from .effects import LOADS, AbstractEffect
+
+        # Effects that do not act in this configuration (no states there) are left out.
+        pairs = [(e, z) for e, z in zip(self.effects, self._split_effects(configuration, state))
+                 if configuration in e.configurations]
+        effects = [e for e, _ in pairs]
+        u_raw = inputs.command(t)
+        p_s = inputs.supply(t)
+        loads = LOADS[configuration]
+        if aux is None:
+            aux = self.prepare(inputs)
+        ctx = {"u_raw": u_raw, "loads": loads, "stroke": self.cylinder.stroke, "friction_model": self.friction,
+               "t": t, "inputs": inputs, "aux": aux}
+        if configuration == "vessel":
+            ctx["p_v"] = state[0]
+            ctx["V_v"] = inputs.volume + self.vessel.dead_volume + inputs.tube_volume
+            dvol = {"v": 0.0}
+            channels = {"v": inputs.channel}
+            x, v = jnp.zeros(()), jnp.zeros(())
+        else:
+            ctx["p_A"], ctx["p_B"] = state[0], state[1]
+            if configuration == "cylinder_fixed":
+                x, v = inputs.x_fixed, jnp.zeros(())
+            else:
+                x, v = state[2], state[3]
+            v_a, v_b, dv_a, dv_b = self.cylinder.volumes(x, v)
+            ctx["V_A"], ctx["V_B"] = v_a + inputs.tube_volume, v_b + inputs.tube_volume
+            dvol = {"A": dv_a, "B": dv_b}
+            channels = {"A": 0, "B": 1}
+        ctx["x"], ctx["v"] = x, v
+        u = u_raw
+        for e, z in pairs:
+            u = e.command(u, z, ctx)
+        ctx["u"] = u
+        flows = {ld: self.valve.channel_flows(channels[ld], u, p_s, ctx[f"p_{ld}"]) for ld in loads}
+        if any(type(e).inlet_pressure is not AbstractEffect.inlet_pressure for e in effects):
+            ctx["m_demand"] = sum(flows[ld][0] for ld in loads)
+            p_in = p_s
+            for e in effects:
+                p_in = e.inlet_pressure(p_in, ctx)
+            flows = {ld: self.valve.channel_flows(channels[ld], u, p_in, ctx[f"p_{ld}"]) for ld in loads}
+        else:
+            p_in = p_s
+        ctx["p_in"] = p_in
+        if any(type(e).port_pressure is not AbstractEffect.port_pressure for e in effects):
+            for ld in loads:
+                p_port = ctx[f"p_{ld}"]
+                m_net = flows[ld][0] - flows[ld][1]
+                for e in effects:
+                    p_port = e.port_pressure(ld, p_port, m_net, ctx)
+                flows[ld] = self.valve.channel_flows(channels[ld], u, p_in, p_port)
+        extra = {ld: [] for ld in loads}
+        for e in effects:
+            for ld, m in e.extra_flows(ctx).items():
+                if ld in extra:
+                    extra[ld].append(m)
+        dps = []
+        for ld in loads:
+            m_in, m_ex = flows[ld]
+            ctx[f"m_valve_{ld}"] = m_in - m_ex
+            parts = [m_in, -m_ex]
+            m_net = m_in - m_ex
+            for e, z in pairs:
+                if type(e).flow_into_load is not AbstractEffect.flow_into_load:
+                    m_net = e.flow_into_load(ld, m_net, z, ctx)
+                    parts = [m_net]
+            parts = parts + extra[ld]
+            ctx[f"m_net_{ld}"] = sum(parts)
+            dp = chamber_pressure_rate(self.heat, ctx[f"p_{ld}"], ctx[f"V_{ld}"], dvol[ld], jnp.stack(parts))
+            for e, z in pairs:
+                dp = e.pressure_rate(ld, dp, z, ctx)
+            dps.append(dp)
+        if configuration == "cylinder_free":
+            zf = state[4:4 + self.friction.n_states]
+            f_f = self.friction_force(v, zf, x, ctx["p_A"], ctx["p_B"], [z for _, z in pairs], effects)
+            force = self.cylinder.piston_force(ctx["p_A"], ctx["p_B"]) - f_f + self.cylinder.stop_force(x, v)
+            acc = force / self.cylinder.mass  # Eq 4.2 with F_L = 0
+            dz = self.friction.state_rate(v, zf, x, ctx["p_A"], ctx["p_B"])
+            base = jnp.concatenate([jnp.stack(dps + [v, acc]), dz])
+        else:
+            base = jnp.stack(dps)
+        rates = {id(e): e.state_rate(z, ctx) for e, z in pairs}
+        return jnp.concatenate([base] + [rates[id(e)] if id(e) in rates else jnp.zeros((0,)) for e in self.effects])
+
     def simulate(self, configuration: str, inputs: TestInputs,
                  settings: SolverSettings = SolverSettings()) -> Simulation:
         """Simulate one test; returns the configuration's :data:`SIGNALS` at ``inputs.t``."""
@@ -199,9 +331,10 @@ class Circuit(eqx.Module):
         if configuration == "cylinder_driven":
             return self._driven(inputs)
         scale = self._scale(configuration)
+        aux = self.prepare(inputs)
 
         def field(t, y, args):
-            return self.rates(configuration, t, y * scale, inputs) / scale
+            return self.rates(configuration, t, y * scale, inputs, aux) / scale
 
         y0 = self.initial_state(configuration, inputs) / scale
         controller = diffrax.PIDController(rtol=settings.rtol, atol=settings.atol,
@@ -219,33 +352,63 @@ class Circuit(eqx.Module):
                        "F": self.cylinder.piston_force(ys[:, 0], ys[:, 1])}
         else:
             signals = {"p_A": ys[:, 0], "p_B": ys[:, 1], "x": ys[:, 2], "v": ys[:, 3]}
+        for e in self.effects:
+            signals = e.observe(inputs.t, signals)
         return Simulation(signals, sol.result._value, sol.stats["num_accepted_steps"])
 
     def _driven(self, inputs: TestInputs) -> Simulation:
         """Externally driven piston: rod force F = F_p - F_f(v) - m a (Eq 4.2-4.3), with v and a
-        from the measured position. Friction states, if any, are integrated along v(t)."""
+        from the measured position. Friction states (and the effects' states), if any, are
+        integrated along v(t)."""
         t, x = inputs.t, inputs.x_drive
         v = jnp.gradient(x, t)
         acc = jnp.gradient(v, t)
         a_p = inputs.piston_area
         f_p = inputs.p_A_drive * a_p - inputs.p_B_drive * (a_p - inputs.rod_area) - P_ATM * inputs.rod_area
         nz = self.friction.n_states
-        if nz == 0:
+        effects = [e for e in self.effects if "cylinder_driven" in e.configurations]
+        sizes = [e.n_states("cylinder_driven") for e in effects]
+        n_all = nz + sum(sizes)
+
+        def split(zz):
+            out, i = [], nz
+            for n in sizes:
+                out.append(zz[i:i + n])
+                i += n
+            return zz[:nz], out
+
+        def force(vv, zz, xx, pa, pb):
+            zf, ze = split(zz)
+            return self.friction_force(vv, zf, xx, pa, pb, ze, effects)
+
+        if n_all == 0:
             z = jnp.zeros((t.shape[0], 0))
             result, steps = jnp.asarray(0), jnp.asarray(0)
         else:
             def field(tt, zz, args):
                 vv = jnp.interp(tt, t, v)
                 xx = jnp.interp(tt, t, x)
-                return self.friction.state_rate(vv, zz, xx, jnp.interp(tt, t, inputs.p_A_drive),
-                                                jnp.interp(tt, t, inputs.p_B_drive))
+                pa, pb = jnp.interp(tt, t, inputs.p_A_drive), jnp.interp(tt, t, inputs.p_B_drive)
+                zf, ze = split(zz)
+                ctx = {"v": vv, "x": xx, "p_A": pa, "p_B": pb, "stroke": self.cylinder.stroke,
+                       "friction_model": self.friction}
+                ctx["friction_scale"] = 1.0
+                return jnp.concatenate([self.friction.state_rate(vv, zf, xx, pa, pb)]
+                                       + [e.state_rate(zi, ctx) for e, zi in zip(effects, ze)])
+
+            ctx0 = {"v": v[0], "u": jnp.zeros(())}
+            z0 = jnp.concatenate([self.friction.initial_state()]
+                                 + [e.initial_state("cylinder_driven", ctx0) for e in effects])
             sol = diffrax.diffeqsolve(diffrax.ODETerm(field), diffrax.Kvaerno5(), t[0], t[-1], 1e-4,
-                                      self.friction.initial_state(), saveat=diffrax.SaveAt(ts=t),
+                                      z0, saveat=diffrax.SaveAt(ts=t),
                                       stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-9),
                                       max_steps=100_000, throw=False)
             z, result, steps = sol.ys, sol.result._value, sol.stats["num_accepted_steps"]
-        f_f = jax.vmap(self.friction.force)(v, z, x, inputs.p_A_drive, inputs.p_B_drive)
-        return Simulation({"F": f_p - f_f - inputs.driven_mass * acc}, result, steps)
+        f_f = jax.vmap(force)(v, z, x, inputs.p_A_drive, inputs.p_B_drive)
+        signals = {"F": f_p - f_f - inputs.driven_mass * acc}
+        for e in self.effects:
+            signals = e.observe(inputs.t, signals)
+        return Simulation(signals, result, steps)
 
 
 def thesis_circuit(flow_function: str = "extended", discharge: str = "constant") -> Circuit:

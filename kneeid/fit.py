@@ -30,7 +30,7 @@ from .signals import moving_average
 from .valve import PATHS
 
 GROUPS = ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "valve.cd", "valve.u_neutral", "valve.cracking_pressure",
-          "cylinder.dead_volumes", "friction", "friction.levels", "vessel.dead_volume")
+          "cylinder.dead_volumes", "friction", "friction.levels", "vessel.dead_volume", "effects")
 #: Lower bound of the cracking ratio: P_atm / P_supply (Table 4.2, min P_d/P_u).
 A_MIN = P_ATM / 7.0e5
 _FRICTION_FIELDS = ("F_sf", "F_cf", "C_vf", "xdot_s", "delta")
@@ -99,6 +99,15 @@ class Parametrisation:
                                         "log", np.ones((), bool), 1.0))
         if "vessel.dead_volume" in groups:
             leaves.append(_Leaf("vessel.dead_volume", lambda c: c.vessel.dead_volume, "log", np.ones((), bool), 1e-6))
+        self.effect_configurations = {}
+        if "effects" in groups:
+            for i, e in enumerate(circuit.effects):
+                for fld, (kind, scale) in e.parameters.items():
+                    name = f"effects.{e.name}.{fld}"
+                    shape = np.shape(np.asarray(getattr(e, fld)))
+                    leaves.append(_Leaf(name, lambda c, i=i, f=fld: getattr(c.effects[i], f), kind,
+                                        np.ones(shape, bool), scale))
+                    self.effect_configurations[name] = tuple(e.configurations)
         self.leaves = leaves
         self.sizes = [int(np.sum(lf.mask)) for lf in leaves]
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
@@ -120,6 +129,10 @@ class Parametrisation:
         near[hi[frac >= min_weight]] = True
         out = []
         for lf, off, n in zip(self.leaves, self.offsets[:-1], self.sizes):
+            if lf.name.startswith("effects."):
+                if configuration in self.effect_configurations[lf.name]:
+                    out += list(range(off, off + n))
+                continue
             if lf.name.startswith("valve.") and configuration == "cylinder_driven":
                 continue
             if lf.name.startswith("valve.") and np.ndim(lf.mask) == 1:
@@ -138,7 +151,8 @@ class Parametrisation:
     #: Box bounds of the clipped kinds (Table 4.2). b, a and beta are affine in theta and
     #: clipped to their bounds: their identified values often sit on a bound (b = 0: never
     #: choked; a = 1: no cracking; beta = 1), where a sigmoid would have a vanishing gradient.
-    _BOX = {"clip_b": (0.0, P_CR), "clip_a": (A_MIN, 1.0), "clip01": (0.0, 1.0), "clip_dp": (0.0, 1.0e5)}
+    _BOX = {"clip_b": (0.0, P_CR), "clip_a": (A_MIN, 1.0), "clip01": (0.0, 1.0), "clip_dp": (0.0, 1.0e5),
+            "nonneg": (0.0, np.inf)}
 
     # forward transforms (theta -> physical) on the trained entries
     @staticmethod
@@ -154,6 +168,8 @@ class Parametrisation:
             return scale * jnp.exp(th)
         if kind == "sigmoid01":
             return _sig(th)
+        if kind == "affine0":
+            return scale * th
         return 5.0 + scale * th
 
     @staticmethod
@@ -166,6 +182,8 @@ class Parametrisation:
             return np.log(np.maximum(x, 1e-30) / scale)
         if kind == "sigmoid01":
             return _logit(np.clip(x, 1e-6, 1 - 1e-6))
+        if kind == "affine0":
+            return x / scale
         return (x - 5.0) / scale
 
     def pack(self, circuit: Circuit) -> jnp.ndarray:

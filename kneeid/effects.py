@@ -1,0 +1,431 @@
+"""Candidate physics: one augmentation of the thesis model per effect of the diagnosis
+vocabulary (``docs/spec/diagnosis-report.md``).
+
+Each candidate is an :class:`AbstractEffect`, an equinox module whose array fields are its
+trainable parameters (declared with kind and scale in ``parameters``, for
+:class:`kneeid.fit.Parametrisation`). A circuit carries a tuple of them
+(``Circuit.effects``) and calls their hooks at fixed points of its right-hand side:
+
+0. :meth:`~AbstractEffect.prepare` -- once per simulation, from the test's inputs;
+1. :meth:`~AbstractEffect.command` -- the command the valve's tables are read at;
+2. :meth:`~AbstractEffect.inlet_pressure` -- the valve's inlet pressure;
+3. :meth:`~AbstractEffect.port_pressure` -- the pressure the valve sees at a load's port;
+   :meth:`~AbstractEffect.extra_flows` -- mass flows added to each load;
+4. :meth:`~AbstractEffect.flow_into_load` -- the net valve flow as it reaches the load;
+5. :meth:`~AbstractEffect.pressure_rate` -- dP/dt of each load;
+6. :meth:`~AbstractEffect.friction` -- the friction force;
+7. :meth:`~AbstractEffect.observe` -- the signals as the sensors report them;
+
+and :meth:`~AbstractEffect.state_rate` for the effect's own states. Every candidate reduces to
+the nominal model at its ``null`` parameters; its ``probe`` is a small, physically plausible
+magnitude at which the diagnosis evaluates the Gauss-Newton score (several candidates have a
+vanishing derivative exactly at the null, e.g. a lag of a held command). The candidates are
+deliberately simple and generic (first-order lags, linear conductances, a Dahl element, a
+position table): they are not the virtual rig's truth models.
+
+A lag written as a state needs a time constant; ``_TAU_FLOOR`` (0.2 ms, 1/50 of the 10 ms
+control period) is added to every fitted time constant, so "no lag" is a 0.2 ms lag, below
+what 200 Hz data resolve.
+"""
+
+import abc
+from typing import ClassVar
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array
+
+from .friction import StribeckFriction, _smoothstep, _soft_saturate
+from .gas import P_ATM, R_AIR, T_REF
+
+_TAU_FLOOR = 2e-4
+_TINY = 1e-12
+
+#: Which configurations have which loads (pressure nodes fed by the valve).
+LOADS = {"vessel": ("v",), "cylinder_fixed": ("A", "B"), "cylinder_free": ("A", "B"), "cylinder_driven": ()}
+
+
+class AbstractEffect(eqx.Module):
+    """One candidate augmentation; identity hooks by default.
+
+    ``name``: the vocabulary name; ``parameters``: field -> (kind, scale) for the
+    parametrisation (kinds of :class:`kneeid.fit.Parametrisation`: ``nonneg`` for magnitudes
+    >= 0 whose null is 0, ``affine0`` for signed values about 0, ``log``, ``clip01``);
+    ``null``/``probe``: field -> value; ``configurations``: where the effect acts;
+    ``regimes``: the operating regimes where its residual signature is expected (used in the
+    evidence sentences of a diagnosis)."""
+
+    name: ClassVar[str]
+    parameters: ClassVar[dict]
+    null: ClassVar[dict]
+    probe: ClassVar[dict]
+    configurations: ClassVar[tuple]
+    regimes: ClassVar[tuple] = ()
+
+    def n_states(self, configuration: str) -> int:
+        return 0
+
+    def initial_state(self, configuration: str, ctx: dict) -> Array:
+        return jnp.zeros((self.n_states(configuration),))
+
+    def state_scale(self, configuration: str) -> Array:
+        return jnp.ones((self.n_states(configuration),))
+
+    def command(self, u, z, ctx):
+        return u
+
+    def prepare(self, inputs):
+        """Anything computed once per simulation from the inputs (passed back as
+        ``ctx["aux"][id(self)]``)."""
+        return None
+
+    def inlet_pressure(self, p_in, ctx):
+        return p_in
+
+    def port_pressure(self, load, p, m_net, ctx):
+        """Pressure (Pa) the valve sees at the port of ``load`` (P: the load's pressure; m_net:
+        the valve's net flow into it at P)."""
+        return p
+
+    def extra_flows(self, ctx) -> dict:
+        """Mass flows (kg/s) added to each load, by load name."""
+        return {}
+
+    def flow_into_load(self, load, m_net, z, ctx):
+        return m_net
+
+    def pressure_rate(self, load, dp, z, ctx):
+        return dp
+
+    def friction_scale(self, ctx):
+        """Factor (dimensionless) on the whole friction force."""
+        return 1.0
+
+    def friction(self, f, z, ctx):
+        """The friction force (N) given the nominal (scaled) one ``f``."""
+        return f
+
+    def state_rate(self, z, ctx) -> Array:
+        return jnp.zeros_like(z)
+
+    def observe(self, t, signals: dict) -> dict:
+        return signals
+
+    def values(self) -> dict:
+        """Current parameter values (SI), by field name."""
+        return {k: jnp.asarray(getattr(self, k)).tolist() for k in self.parameters}
+
+
+def _speed(v):
+    return jnp.sqrt(v * v + _TINY**2)
+
+
+def _branch_params(fr: StribeckFriction, v):
+    """Direction-blended Stribeck parameters and saturation, as in StribeckFriction.force."""
+    eps_mid = 0.5 * (fr.positive.epsilon + fr.negative.epsilon)
+    lam = _smoothstep(0.5 + v / (2.0 * fr.blend * eps_mid))
+    br = lambda n: lam * getattr(fr.positive, n) + (1 - lam) * getattr(fr.negative, n)
+    eps = br("epsilon")
+    sat = _soft_saturate(v / eps, fr.corner)
+    return {n: br(n) for n in ("F_sf", "F_cf", "C_vf", "xdot_s", "delta")}, sat
+
+
+class FrictionalLag(AbstractEffect):
+    """Friction memory in gross sliding: the Stribeck (velocity-weakening) term of Eq 4.7 is
+    evaluated at a lagged speed q, dq/dt = (|v| - q) / (tau + floor) (first-order lag, as in
+    the Hess-Soom / LuGre lag description). ``tau_s`` in s."""
+
+    tau_s: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    name: ClassVar[str] = "frictional_lag"
+    parameters: ClassVar[dict] = {"tau_s": ("nonneg", 1e-2)}
+    null: ClassVar[dict] = {"tau_s": 0.0}
+    probe: ClassVar[dict] = {"tau_s": 0.01}
+    configurations: ClassVar[tuple] = ("cylinder_free", "cylinder_driven")
+    regimes: ClassVar[tuple] = ("acceleration", "deceleration", "velocity reversal")
+
+    def n_states(self, configuration):
+        return 1 if configuration in self.configurations else 0
+
+    def state_scale(self, configuration):
+        return jnp.full((self.n_states(configuration),), 0.1)
+
+    def initial_state(self, configuration, ctx):
+        return jnp.reshape(_speed(ctx["v"]), (1,))[: self.n_states(configuration)]
+
+    def state_rate(self, z, ctx):
+        return ((_speed(ctx["v"]) - z[0]) / (self.tau_s + _TAU_FLOOR))[None]
+
+    def friction(self, f, z, ctx):
+        fr = ctx["friction_model"]
+        if not isinstance(fr, StribeckFriction):
+            raise TypeError("frictional_lag augments the Stribeck friction model")
+        p, sat = _branch_params(fr, ctx["v"])
+        q = jnp.maximum(z[0], 0.0)
+        strib = lambda s: (p["F_sf"] - p["F_cf"]) * jnp.exp(-((jnp.maximum(s, _TINY) / p["xdot_s"]) ** p["delta"]))
+        return f + ctx["friction_scale"] * sat * (strib(q) - strib(_speed(ctx["v"])))
+
+
+class Presliding(AbstractEffect):
+    """Pre-sliding compliance: a fraction ``phi`` (0-1) of the Coulomb force is carried by a
+    Dahl element (Dahl 1968) of initial stiffness ``k_N_m``: F_d = F_c w, dw/dt = (k / F_c)
+    (v - |v| w), in place of Eq 4.8's linear regularisation, so the seal deflects elastically
+    at reversal and rest instead of creeping."""
+
+    phi: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    k_N_m: Array = eqx.field(converter=jnp.asarray, default=2e5)
+    name: ClassVar[str] = "presliding"
+    parameters: ClassVar[dict] = {"phi": ("clip01", 1.0), "k_N_m": ("log", 1e5)}
+    null: ClassVar[dict] = {"phi": 0.0, "k_N_m": 2e5}
+    probe: ClassVar[dict] = {"phi": 0.3, "k_N_m": 2e5}
+    configurations: ClassVar[tuple] = ("cylinder_free", "cylinder_driven")
+    regimes: ClassVar[tuple] = ("velocity reversal", "rest")
+
+    def n_states(self, configuration):
+        return 1 if configuration in self.configurations else 0
+
+    def state_rate(self, z, ctx):
+        fr = ctx["friction_model"]
+        p, _ = _branch_params(fr, ctx["v"])
+        v = ctx["v"]
+        return (self.k_N_m / p["F_cf"] * (v - _speed(v) * z[0]))[None]
+
+    def friction(self, f, z, ctx):
+        fr = ctx["friction_model"]
+        p, sat = _branch_params(fr, ctx["v"])
+        f_c = ctx["friction_scale"] * p["F_cf"]
+        return f + self.phi * f_c * (z[0] - sat)
+
+
+class PressureDependentFriction(AbstractEffect):
+    """Seal friction growing with chamber pressure: F_f x (1 + kappa p_g / 5 bar), p_g the mean
+    gauge pressure of the chambers (kappa dimensionless, signed)."""
+
+    kappa: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    name: ClassVar[str] = "pressure_dependent_friction"
+    parameters: ClassVar[dict] = {"kappa": ("affine0", 0.1)}
+    null: ClassVar[dict] = {"kappa": 0.0}
+    probe: ClassVar[dict] = {"kappa": 0.1}
+    configurations: ClassVar[tuple] = ("cylinder_free", "cylinder_driven")
+    regimes: ClassVar[tuple] = ("high pressure", "low pressure")
+
+    def friction_scale(self, ctx):
+        p_g = 0.5 * (ctx["p_A"] + ctx["p_B"]) - P_ATM
+        return 1.0 + self.kappa * p_g / 5e5
+
+
+class PositionDependentFriction(AbstractEffect):
+    """Friction varying along the stroke: F_f x (1 + sum_k c_k h_k(x)), h_k the C1 hat
+    functions of a 7-node table over the stroke (``c`` dimensionless)."""
+
+    c: Array = eqx.field(converter=jnp.asarray, default_factory=lambda: jnp.zeros(7))
+    name: ClassVar[str] = "position_dependent_friction"
+    parameters: ClassVar[dict] = {"c": ("affine0", 0.1)}
+    null: ClassVar[dict] = {"c": [0.0] * 7}
+    probe: ClassVar[dict] = {"c": [0.05] * 7}
+    configurations: ClassVar[tuple] = ("cylinder_free", "cylinder_driven")
+    regimes: ClassVar[tuple] = ("mid-stroke", "near a stroke end")
+
+    def friction_scale(self, ctx):
+        from .valve import interp_c1
+
+        half = 0.5 * ctx["stroke"]
+        grid = jnp.linspace(-half, half, self.c.shape[0])
+        return 1.0 + interp_c1(ctx["x"], grid, self.c, corner=0.1 * (grid[1] - grid[0]))
+
+
+class ValveSpoolDynamics(AbstractEffect):
+    """Spool lag: the tables are read at a command u_s that follows the held command through a
+    first-order lag of time constant ``tau_s`` (s). For a zero-order-hold command the lag has
+    a closed form, u_s(t) = u_k + (u_s(t_k) - u_k) exp(-(t - t_k) / tau) in hold period k,
+    with u_s(t_k) from a scan over the periods (:meth:`prepare`): no state, no stiffness, and
+    exactly the nominal model at tau = 0."""
+
+    tau_s: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    name: ClassVar[str] = "valve_spool_dynamics"
+    parameters: ClassVar[dict] = {"tau_s": ("nonneg", 1e-2)}
+    null: ClassVar[dict] = {"tau_s": 0.0}
+    probe: ClassVar[dict] = {"tau_s": 0.005}
+    configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
+    regimes: ClassVar[tuple] = ("command step",)
+
+    def _tau(self):
+        # Far below the 1e-16 s by which the solver steps past each jump time.
+        return jnp.maximum(self.tau_s, 1e-20)
+
+    def prepare(self, inputs):
+        """u_s at the start of every hold period."""
+        import jax
+
+        th, uh = inputs.t_hold, inputs.u_hold
+        decay = jnp.exp(-jnp.diff(th) / self._tau())
+
+        def step(s, k):
+            nxt = uh[k] + (s - uh[k]) * decay[k]
+            return nxt, nxt
+
+        _, rest = jax.lax.scan(step, uh[0], jnp.arange(th.shape[0] - 1))
+        return jnp.concatenate([uh[:1], rest])
+
+    def command(self, u, z, ctx):
+        inputs, s = ctx["inputs"], ctx["aux"][id(self)]
+        k = jnp.clip(jnp.searchsorted(inputs.t_hold, ctx["t"] - inputs.delay, side="right") - 1,
+                     0, inputs.u_hold.shape[0] - 1)
+        dt = jnp.maximum(ctx["t"] - inputs.delay - inputs.t_hold[k], 0.0)
+        return u + (s[k] - inputs.u_hold[k]) * jnp.exp(-dt / self._tau())
+
+
+class ValveNullOffset(AbstractEffect):
+    """The valve is closed at u_neutral + ``offset_V`` rather than at its tables' neutral."""
+
+    offset_V: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    name: ClassVar[str] = "valve_null_offset"
+    parameters: ClassVar[dict] = {"offset_V": ("affine0", 0.1)}
+    null: ClassVar[dict] = {"offset_V": 0.0}
+    probe: ClassVar[dict] = {"offset_V": 0.02}
+    configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
+    regimes: ClassVar[tuple] = ("small opening",)
+
+    def command(self, u, z, ctx):
+        return u - self.offset_V
+
+
+class ValveLeakage(AbstractEffect):
+    """Laminar leakage across the spool lands at every command: G (kg/(s Pa)) times the
+    pressure difference, inlet -> load and load -> atmosphere."""
+
+    G_kg_s_Pa: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    name: ClassVar[str] = "valve_leakage"
+    parameters: ClassVar[dict] = {"G_kg_s_Pa": ("nonneg", 1e-11)}
+    null: ClassVar[dict] = {"G_kg_s_Pa": 0.0}
+    probe: ClassVar[dict] = {"G_kg_s_Pa": 5e-12}
+    configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
+    regimes: ClassVar[tuple] = ("small opening", "rest")
+
+    def extra_flows(self, ctx):
+        return {ld: self.G_kg_s_Pa * ((ctx["p_in"] - ctx[f"p_{ld}"]) - (ctx[f"p_{ld}"] - P_ATM))
+                for ld in ctx["loads"]}
+
+
+class PistonLeakage(AbstractEffect):
+    """Laminar leakage past the piston seal, G_AB (p_A - p_B) from A to B, and past the rod
+    seal, G_rod (p_B - P_a) out of B (kg/(s Pa))."""
+
+    G_AB_kg_s_Pa: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    G_rod_kg_s_Pa: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    name: ClassVar[str] = "piston_leakage"
+    parameters: ClassVar[dict] = {"G_AB_kg_s_Pa": ("nonneg", 1e-11), "G_rod_kg_s_Pa": ("nonneg", 1e-11)}
+    null: ClassVar[dict] = {"G_AB_kg_s_Pa": 0.0, "G_rod_kg_s_Pa": 0.0}
+    probe: ClassVar[dict] = {"G_AB_kg_s_Pa": 5e-12, "G_rod_kg_s_Pa": 2e-12}
+    configurations: ClassVar[tuple] = ("cylinder_fixed", "cylinder_free")
+    regimes: ClassVar[tuple] = ("rest", "small opening")
+
+    def extra_flows(self, ctx):
+        m_ab = self.G_AB_kg_s_Pa * (ctx["p_A"] - ctx["p_B"])
+        return {"A": -m_ab, "B": m_ab - self.G_rod_kg_s_Pa * (ctx["p_B"] - P_ATM)}
+
+
+class TubeDynamics(AbstractEffect):
+    """Resistance of the tube between valve port and load (the resistive part of Richer and
+    Hurmuzlu's line model): the valve sees the port pressure P_t = P + R m, m the valve's net
+    flow into the load evaluated at P (one explicit correction), so charging and exhausting
+    flows both lag the nominal ones at high flow (``R_Pa_s_kg`` in Pa s/kg)."""
+
+    R_Pa_s_kg: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    name: ClassVar[str] = "tube_dynamics"
+    parameters: ClassVar[dict] = {"R_Pa_s_kg": ("nonneg", 1e6)}
+    null: ClassVar[dict] = {"R_Pa_s_kg": 0.0}
+    probe: ClassVar[dict] = {"R_Pa_s_kg": 1e6}
+    configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
+    regimes: ClassVar[tuple] = ("large opening", "command step")
+
+    def port_pressure(self, load, p, m_net, ctx):
+        return p + self.R_Pa_s_kg * m_net
+
+
+class SupplyPressureDroop(AbstractEffect):
+    """The valve's inlet pressure sags below the measured supply in proportion to the flow the
+    valve draws: p_in = p_s - R m_in (``R`` in Pa s/kg; m_in the inflow the valve would draw
+    at p_s, so the relation stays explicit)."""
+
+    R_Pa_s_kg: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    name: ClassVar[str] = "supply_pressure_droop"
+    parameters: ClassVar[dict] = {"R_Pa_s_kg": ("nonneg", 1e6)}
+    null: ClassVar[dict] = {"R_Pa_s_kg": 0.0}
+    probe: ClassVar[dict] = {"R_Pa_s_kg": 1e6}
+    configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
+    regimes: ClassVar[tuple] = ("large opening", "choked")
+
+    def inlet_pressure(self, p_in, ctx):
+        m = jnp.maximum(ctx["m_demand"], 0.0)
+        return p_in - self.R_Pa_s_kg * m
+
+
+class WallHeatTransfer(AbstractEffect):
+    """Wall heat exchange: the gas temperature excess theta = T/T_0 - 1 of each load follows
+    dtheta/dt = (gamma - 1) m_net R T_0 / (P V) - h theta (adiabatic heating by inflow,
+    relaxation at rate ``h_1_s`` in 1/s), and the pressure relaxes with it, dP/dt gets
+    -P h theta. h = 0 is the nominal polytropic model of Eq 4.4."""
+
+    h_1_s: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    name: ClassVar[str] = "heat_transfer"
+    parameters: ClassVar[dict] = {"h_1_s": ("nonneg", 1.0)}
+    null: ClassVar[dict] = {"h_1_s": 0.0}
+    probe: ClassVar[dict] = {"h_1_s": 0.5}
+    configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
+    regimes: ClassVar[tuple] = ("rest after a command step", "large opening")
+
+    def n_states(self, configuration):
+        return len(LOADS[configuration]) if configuration in self.configurations else 0
+
+    def state_scale(self, configuration):
+        return jnp.full((self.n_states(configuration),), 0.1)
+
+    def pressure_rate(self, load, dp, z, ctx):
+        theta = z[ctx["loads"].index(load)]
+        return dp - ctx[f"p_{load}"] * self.h_1_s * theta
+
+    def state_rate(self, z, ctx):
+        gamma = 1.4
+        rate = jnp.stack([(gamma - 1.0) * ctx[f"m_net_{ld}"] * R_AIR * T_REF / (ctx[f"p_{ld}"] * ctx[f"V_{ld}"])
+                          for ld in ctx["loads"]])
+        return rate - self.h_1_s * z
+
+
+#: Signals a sensor-delay candidate may shift, in the order of its ``delay_s`` field.
+DELAY_SIGNALS = ("p_vessel", "p_A", "p_B", "x", "F")
+
+
+class SensorDelay(AbstractEffect):
+    """Each sensor channel may lag: the reported signal is y(t - d_k), linearly interpolated on
+    the sample grid (``delay_s`` in s, one per signal of :data:`DELAY_SIGNALS`)."""
+
+    delay_s: Array = eqx.field(converter=jnp.asarray, default_factory=lambda: jnp.zeros(len(DELAY_SIGNALS)))
+    name: ClassVar[str] = "sensor_delay"
+    parameters: ClassVar[dict] = {"delay_s": ("nonneg", 1e-2)}
+    null: ClassVar[dict] = {"delay_s": [0.0] * len(DELAY_SIGNALS)}
+    probe: ClassVar[dict] = {"delay_s": [0.002] * len(DELAY_SIGNALS)}
+    configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free", "cylinder_driven")
+    regimes: ClassVar[tuple] = ("command step", "fast change")
+
+    def observe(self, t, signals):
+        out = dict(signals)
+        for k, name in enumerate(DELAY_SIGNALS):
+            if name in out:
+                out[name] = jnp.interp(t - self.delay_s[k], t, out[name])
+        return out
+
+
+#: The candidate library, one class per vocabulary effect.
+LIBRARY = {cls.name: cls for cls in (FrictionalLag, Presliding, PressureDependentFriction,
+                                     PositionDependentFriction, ValveSpoolDynamics, ValveNullOffset,
+                                     ValveLeakage, PistonLeakage, TubeDynamics, SupplyPressureDroop,
+                                     WallHeatTransfer, SensorDelay)}
+
+
+def make_effect(name: str, values: dict | None = None) -> AbstractEffect:
+    """A candidate at its null (``values`` overrides fields, SI)."""
+    if name not in LIBRARY:
+        raise ValueError(f"unknown effect {name!r}; known: {sorted(LIBRARY)}")
+    cls = LIBRARY[name]
+    kw = {**cls.null, **(values or {})}
+    return cls(**{k: jnp.asarray(v, dtype=float) for k, v in kw.items()})

@@ -33,7 +33,7 @@ def cmd_generate(args):
         protos = []
         for g in args.protocols:
             if g in groups:
-                protos += groups[g]() if g == "dynamic" else groups[g](args.cycles)
+                protos += groups[g]() if g in ("dynamic", "diagnosis") else groups[g](args.cycles)
             else:
                 matches = [p for p in all_protocols(args.cycles) if p.test_id == g]
                 if not matches:
@@ -109,6 +109,12 @@ def cmd_fit(args):
     run_fit_cli(args)
 
 
+def cmd_diagnose(args):
+    from .diagnose import run_diagnose_cli
+
+    run_diagnose_cli(args)
+
+
 def cmd_compare_flow(args):
     from .compare import run_compare_cli
 
@@ -123,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", required=True)
     g.add_argument("--effects", nargs="*", help="hidden effects, NAME or NAME='{\"param\": value}'")
     g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--protocols", nargs="*", help="friction, orifice, dynamic, or test ids (default: all)")
+    g.add_argument("--protocols", nargs="*", help="friction, orifice, dynamic, diagnosis, or test ids (default: all)")
     g.add_argument("--cycles", type=int, default=1, help="command cycles per friction/orifice test")
     g.add_argument("--sample-rate", type=float, default=None, help="decimate the 1 kHz capture to this rate")
     g.add_argument("--noise-scale", type=float, default=1.0)
@@ -177,6 +183,17 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--small-band", type=float, default=1.0, help="small opening: command within this many V of neutral")
     c.add_argument("--no-plots", action="store_true")
     c.set_defaults(func=cmd_compare_flow)
+    d = sub.add_parser("diagnose", help="locate the nominal model's mismatch, name the missing physics, model it")
+    d.add_argument("file")
+    d.add_argument("--out", required=True)
+    d.add_argument("--candidates", nargs="*", default=None, help="effects to consider (default: all that apply)")
+    d.add_argument("--top", type=int, default=3, help="candidates fitted after the ranking")
+    d.add_argument("--alpha", type=float, default=1e-3, help="level of the acceptance tests")
+    d.add_argument("--max-steps", type=int, default=20, help="LM iterations of the nominal fit")
+    d.add_argument("--candidate-steps", type=int, default=8, help="LM iterations of each candidate fit")
+    d.add_argument("--no-plots", action="store_true")
+    d.add_argument("--force", action="store_true", help="replace an existing report")
+    d.set_defaults(func=cmd_diagnose)
     return p
 
 

@@ -415,6 +415,32 @@ class SensorDelay(AbstractEffect):
         return out
 
 
+class SensorOffsets(AbstractEffect):
+    """Constant offsets of the sensors (a nuisance of every model, not a vocabulary effect):
+    the reported signal is y + o (Pa for pressures, m for x, N for F). Gauge transducers,
+    LVDTs and load cells are zeroed by hand, so a recording carries a bias per channel that no
+    physics explains; without these a candidate that mimics a bias would be 'discovered'."""
+
+    o_p_vessel: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    o_p_A: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    o_p_B: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    o_x: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    o_F: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    name: ClassVar[str] = "sensor_offsets"
+    parameters: ClassVar[dict] = {"o_p_vessel": ("affine0", 1e3), "o_p_A": ("affine0", 1e3),
+                                  "o_p_B": ("affine0", 1e3), "o_x": ("affine0", 1e-4), "o_F": ("affine0", 1.0)}
+    null: ClassVar[dict] = {k: 0.0 for k in ("o_p_vessel", "o_p_A", "o_p_B", "o_x", "o_F")}
+    probe: ClassVar[dict] = null
+    configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free", "cylinder_driven")
+
+    def observe(self, t, signals):
+        out = dict(signals)
+        for name in ("p_vessel", "p_A", "p_B", "x", "F"):
+            if name in out:
+                out[name] = out[name] + getattr(self, f"o_{name}")
+        return out
+
+
 #: The candidate library, one class per vocabulary effect.
 LIBRARY = {cls.name: cls for cls in (FrictionalLag, Presliding, PressureDependentFriction,
                                      PositionDependentFriction, ValveSpoolDynamics, ValveNullOffset,

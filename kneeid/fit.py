@@ -679,7 +679,8 @@ class SparseLM:
     decreases; lambda follows Nielsen's gain-ratio rule."""
 
     def __init__(self, param: Parametrisation, base: Circuit, batches: list[WindowBatch], sigmas: dict,
-                 settings: SolverSettings, window_states: bool = True, table_prior: bool = True):
+                 settings: SolverSettings, window_states: bool = True, table_prior: bool = True,
+                 pin: np.ndarray | None = None):
         self.param, self.base, self.batches = param, base, batches
         self.sig = {k: jnp.asarray(v) for k, v in sigmas.items()}
         self.P = int(param.offsets[-1])
@@ -710,6 +711,10 @@ class SparseLM:
         self.prior_w = (_STATE_SCALE[[_state_index(n) for n in self.local_names]]
                         / np.asarray(prior_sd, float)) ** 2 if self.L else np.zeros(0)
         self.Q = param.smoothness_matrix() if table_prior else np.zeros((self.P, self.P))
+        if pin is not None:
+            # Precision (theta units) holding entries at their start value: how the diagnosis
+            # trains one candidate of a circuit that carries all of them, without recompiling.
+            self.Q = self.Q + np.diag(np.asarray(pin, float))
         #: The prior is on the smoothness of the correction to the start tables, so a good start
         #: (the thesis tables) is kept where the data say nothing.
         self.theta0 = np.concatenate([np.asarray(param.pack(base)), np.zeros(self.L)])
@@ -783,10 +788,13 @@ class SparseLM:
             total += 0.5 * float(np.sum(r[act] ** 2))
         return total
 
-    def normal_equations(self, theta, prior: bool = True):
+    def normal_equations(self, theta, prior: bool = True, residual_at=None):
         """Loss, Gauss-Newton matrix J^T J and gradient J^T r at ``theta`` (with the priors,
-        unless ``prior`` is False: then the data's alone, for standard errors)."""
+        unless ``prior`` is False: then the data's alone, for standard errors). With
+        ``residual_at``, r (and the loss) are taken there and J at ``theta``: a secant score
+        test (the diagnosis's ranking of candidate physics)."""
         te = jnp.concatenate([theta, jnp.zeros(1)])
+        te_r = None if residual_at is None else jnp.concatenate([residual_at, jnp.zeros(1)])
         P = self.P + self.L + 1
         jtj = np.zeros((P, P))
         jtr = np.zeros(P)
@@ -800,6 +808,9 @@ class SparseLM:
             jtr[:self.P] += self.Q @ (np.asarray(theta)[:self.P] - self.theta0[:self.P])
         for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
             r, J, codes = jac(te, self.base, self.sig, b.inputs, tg, mask, index, local)
+            if te_r is not None:
+                r, codes_r = res(te_r, self.base, self.sig, b.inputs, tg, mask, local)
+                codes = np.maximum(np.asarray(codes), np.asarray(codes_r))
             r, J, idx, codes = np.asarray(r), np.asarray(J), np.asarray(index), np.asarray(codes)
             bad = (codes != 0) | ~np.all(np.isfinite(r), axis=1) | ~np.all(np.isfinite(J), axis=(1, 2))
             if np.any(bad & self.active[k]):

@@ -120,10 +120,29 @@ def dynamic_protocols(duration: float = 5.5) -> list[Protocol]:
     ]
 
 
+def diagnosis_protocols() -> list[Protocol]:
+    """A compact set for diagnosis scenarios (about 2 minutes of tests): seven orifice tests
+    spread over both channels, both directions, small and large openings; the vessel, fixed-rod
+    and free-rod 2 Hz sines; a fixed-rod square wave; four friction square waves of Table H.1
+    and the quasi-static free-rod square wave."""
+    orifice = {p.test_id: p for p in orifice_protocols()}
+    keep = ["orifice_A_charge_5p4", "orifice_A_charge_7p0", "orifice_A_charge_9p0", "orifice_A_discharge_2p0",
+            "orifice_B_charge_1p0", "orifice_B_discharge_5p4", "orifice_B_discharge_8p0"]
+    friction = {p.test_id: p for p in friction_protocols()}
+    dyn = dynamic_protocols()
+    p_mid = (P_ATM + 3e5, P_ATM + 3e5 * 1.96 / 1.65, 0.0)
+    fixed_square = Protocol("fixed_rod_square", "fixed_rod", "cylinder_fixed",
+                            {"type": "square", "amplitude": 1.0, "offset": 5.1, "frequency": 0.4, "duty": 0.5},
+                            5.0, "A", p_mid, 2)
+    return ([orifice[k] for k in keep] + [friction[k] for k in ("friction_15", "friction_17", "friction_19")]
+            + dyn + [fixed_square])
+
+
 def all_protocols(cycles: int = 1) -> list[Protocol]:
     return friction_protocols(cycles) + orifice_protocols(cycles) + dynamic_protocols()
 
 
 def protocol_groups() -> dict:
     """Names usable with ``kneeid generate --protocols``."""
-    return {"friction": friction_protocols, "orifice": orifice_protocols, "dynamic": dynamic_protocols}
+    return {"friction": friction_protocols, "orifice": orifice_protocols, "dynamic": dynamic_protocols,
+            "diagnosis": diagnosis_protocols}

@@ -1,0 +1,168 @@
+"""Diagnosis scenario suite (issue 6): virtual-rig recordings that each conceal one effect (a few
+conceal two, some none), diagnosed by ``kneeid.diagnose`` with no knowledge of the truth.
+
+    python experiments/diagnosis_scenarios.py --set dev [--out out/scenarios] [--only NAME ...]
+    python experiments/diagnosis_scenarios.py --set heldback      # run last, once
+
+Each scenario: the rig's truth (effect, magnitude, seed), the diagnosis protocol set
+(:func:`kneeid.protocols.diagnosis_protocols`, 200 Hz), then the diagnosis. Per scenario the
+table gives the top-ranked and the accepted effects, held-out MAE before/after on the most
+improved signal, the fraction of the gap to the noise floor closed (noise MAE = 0.80 sigma,
+sigma estimated from the data), and the recovered magnitude against the truth where the
+candidate's parameter has a counterpart in the rig's truth model. Results are appended to
+``summary.json`` / ``summary.md`` after every scenario (a rerun skips finished ones).
+
+The ``heldback`` set uses other seeds and magnitudes than ``dev`` and was not looked at while
+the diagnosis was developed.
+"""
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+from kneeid.diagnose import diagnose  # noqa: E402
+from kneeid.fit import noise_level  # noqa: E402
+from kneeid.protocols import diagnosis_protocols  # noqa: E402
+from kneeid.recording import read_recording, write_recording  # noqa: E402
+from kneeid.rig import EFFECTS, VirtualRig  # noqa: E402
+
+#: (scenario name, {effect: overrides}, seed). Magnitudes are a fraction of the rig's defaults,
+#: chosen so that the nominal fit's error is of the order of the noise floor.
+DEV = [
+    ("null_a", {}, 201),
+    ("pressure_dependent_friction", {"pressure_dependent_friction": {"kappa": 0.15}}, 202),
+    ("valve_null_offset", {"valve_null_offset": {"offset_V": 0.04}}, 203),
+    ("valve_spool_dynamics", {"valve_spool_dynamics": {"f_n_hz": 25.0, "zeta": 0.8}}, 204),
+    ("sensor_delay", {"sensor_delay": {"signal": "p_A", "delay_s": 0.004}}, 205),
+    ("frictional_lag", {"frictional_lag": {"tau_s": 0.02}}, 206),
+    ("presliding", {"presliding": {}}, 207),
+    ("position_dependent_friction", {"position_dependent_friction": {"bump": 0.2, "slope": 0.05}}, 208),
+    ("valve_leakage", {"valve_leakage": {"G_kg_s_Pa": 0.6e-11}}, 209),
+    ("piston_leakage", {"piston_leakage": {"G_AB_kg_s_Pa": 0.8e-11, "G_rod_kg_s_Pa": 0.15e-11}}, 210),
+    ("tube_dynamics", {"tube_dynamics": {"length_m": 1.5}}, 211),
+    ("supply_pressure_droop", {"supply_pressure_droop": {"A_s_m2": 2.5e-5}}, 212),
+    ("heat_transfer", {"heat_transfer": {"tau_th_s": 1.0}}, 213),
+    ("null_b", {}, 214),
+    ("pair_lag_pressure", {"frictional_lag": {"tau_s": 0.02}, "pressure_dependent_friction": {"kappa": 0.15}}, 215),
+]
+HELDBACK = [
+    ("hb_null", {}, 901),
+    ("hb_pressure_dependent_friction", {"pressure_dependent_friction": {"kappa": 0.2}}, 902),
+    ("hb_valve_null_offset", {"valve_null_offset": {"offset_V": -0.05}}, 903),
+    ("hb_sensor_delay", {"sensor_delay": {"signal": "x", "delay_s": 0.005}}, 904),
+    ("hb_frictional_lag", {"frictional_lag": {"tau_s": 0.03}}, 905),
+    ("hb_valve_leakage", {"valve_leakage": {"G_kg_s_Pa": 0.9e-11}}, 906),
+    ("hb_spool", {"valve_spool_dynamics": {"f_n_hz": 20.0, "zeta": 0.7}}, 907),
+    ("hb_pair_offset_delay", {"valve_null_offset": {"offset_V": 0.05}, "sensor_delay": {"signal": "p_B", "delay_s": 0.005}}, 908),
+]
+
+
+def recovered_vs_truth(effects: dict, finding: dict):
+    """(truth, recovered) of the top finding's magnitude where the candidate's parameter has a
+    counterpart in the rig's truth model, else None."""
+    name = finding["effect"]
+    if name not in effects:
+        return None
+    truth = {**EFFECTS[name]["defaults"], **effects[name]}
+    p = finding.get("parameters", {})
+    if not p:
+        return None
+    if name == "pressure_dependent_friction":
+        return truth["kappa"], p["kappa"]                     # (p/5 bar)^0.8 vs linear in p/5 bar
+    if name == "valve_null_offset":
+        return truth["offset_V"], p["offset_V"]
+    if name == "valve_leakage":
+        return truth["G_kg_s_Pa"], p["G_kg_s_Pa"]
+    if name == "piston_leakage":
+        return truth["G_AB_kg_s_Pa"], p["G_AB_kg_s_Pa"]
+    if name == "frictional_lag":
+        return truth["tau_s"], p["tau_s"]
+    if name == "valve_spool_dynamics":                      # 2nd-order lag: equivalent delay 2 zeta / omega_n
+        return 2 * truth["zeta"] / (2 * np.pi * truth["f_n_hz"]), p["tau_s"]
+    if name == "sensor_delay":
+        k = ("p_vessel", "p_A", "p_B", "x", "F").index(truth["signal"])
+        return truth["delay_s"], p["delay_s"][k]
+    if name == "heat_transfer":
+        return 1.0 / truth["tau_th_s"], p["h_1_s"]
+    return None
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--set", choices=["dev", "heldback"], default="dev")
+    ap.add_argument("--out", default="out/scenarios")
+    ap.add_argument("--only", nargs="*")
+    ap.add_argument("--max-steps", type=int, default=8)
+    ap.add_argument("--candidate-steps", type=int, default=5)
+    a = ap.parse_args()
+    scen = DEV if a.set == "dev" else HELDBACK
+    if a.only:
+        scen = [s for s in scen if s[0] in a.only]
+    out = Path(a.out) / a.set
+    out.mkdir(parents=True, exist_ok=True)
+    summary_path = out / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    for name, effects, seed in scen:
+        if name in summary:
+            print(f"{name}: done earlier ({summary[name]['conclusion']})")
+            continue
+        t0 = time.time()
+        rec_path = out / f"{name}.h5"
+        if not rec_path.exists():
+            rec = VirtualRig(effects=effects, seed=seed).record(diagnosis_protocols(), output_rate_hz=200.0)
+            write_recording(rec, rec_path)
+        rec = read_recording(rec_path)
+        rep = diagnose(rec, out / name, max_steps=a.max_steps, candidate_steps=a.candidate_steps,
+                       log=lambda s: print(f"[{name}] {s}", flush=True))
+        top = next(f for f in rep["findings"] if f["rank"] == 1)
+        acc = [f for f in rep["findings"] if f["accepted"] and f["effect"] != "none"]
+        imp = (acc[0] if acc else top).get("improvement", {})
+        row = {"effects": effects, "seed": seed, "top1": top["effect"], "conclusion": rep["conclusion"],
+               "truth": "+".join(sorted(effects)) or "none", "seconds": time.time() - t0, "improvement": imp}
+        if imp:
+            sig = imp["signal"]
+            sigma = float(np.median([noise_level(t.data[sig]) for t in rec.tests.values() if sig in t.data]))
+            floor = 0.798 * sigma
+            b, f = imp["heldout_mae_before"], imp["heldout_mae_after"]
+            row["noise_mae"] = floor
+            row["gap_closed"] = (b - f) / (b - floor) if b > floor else None
+            row["nominal_over_noise"] = b / floor
+        rv = recovered_vs_truth(effects, acc[0] if acc else top)
+        row["magnitude_truth_recovered"] = rv
+        summary[name] = row
+        tmp = summary_path.with_name(summary_path.name + ".tmp")
+        tmp.write_text(json.dumps(summary, indent=1, default=float))
+        tmp.replace(summary_path)
+        (out / "summary.md").write_text(_table(summary))
+        print(f"{name}: truth {row['truth']}, top-1 {row['top1']}, conclusion {row['conclusion']} "
+              f"({row['seconds']:.0f} s)", flush=True)
+    print(_table(summary))
+
+
+def _table(summary):
+    lines = ["| scenario | truth | top-1 | conclusion | held-out MAE before -> after | gap closed | magnitude truth / recovered |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in summary.items():
+        imp = r.get("improvement") or {}
+        mae = (f"{imp['signal']} {imp['heldout_mae_before']:.4g} -> {imp['heldout_mae_after']:.4g}" if imp else "")
+        gap = f"{100 * r['gap_closed']:.0f} %" if r.get("gap_closed") is not None else ""
+        mv = r.get("magnitude_truth_recovered")
+        mv = f"{mv[0]:.3g} / {mv[1]:.3g}" if mv else ""
+        lines.append(f"| {name} | {r['truth']} | {r['top1']} | {r['conclusion']} | {mae} | {gap} | {mv} |")
+    ok1 = sum(1 for r in summary.values() if r["truth"] != "none" and r["top1"] in r["truth"].split("+"))
+    n1 = sum(1 for r in summary.values() if r["truth"] != "none")
+    nulls = [r for r in summary.values() if r["truth"] == "none"]
+    lines += ["", f"top-1 right: {ok1}/{n1}; null scenarios with an accepted effect: "
+                  f"{sum(1 for r in nulls if r['conclusion'] != 'none')}/{len(nulls)}"]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

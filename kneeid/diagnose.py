@@ -1,0 +1,680 @@
+"""Discover missing physics: fit the nominal model, locate where it misses, rank the candidate
+effects of :mod:`kneeid.effects`, model the best, and accept only what held-out tests support.
+
+Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
+
+1. **Nominal fit** -- the thesis model plus sensor offsets (a nuisance of every model), fitted
+   by :class:`kneeid.fit.SparseLM` to the training tests (multiple shooting, 1 s windows).
+2. **Mismatch** -- whole-test simulations; residuals in sliding windows scored against the
+   noise level estimated from the data (:func:`kneeid.fit.noise_level`); each located window
+   labelled with its operating regime (:func:`regime`).
+3. **Ranking** -- one circuit carries every candidate. The Gauss-Newton score of each
+   candidate is computed in a single pass: Jacobian at the candidates' probe magnitudes,
+   residuals of the nominal fit, and the Schur complement over the nominal parameters and
+   window states (what the nominal model can absorb by re-fitting is not credited):
+   s^T S^-1 s, the score (Lagrange-multiplier) statistic, approximately chi-square with k
+   degrees of freedom at the null.
+4. **Modelling** -- the top candidates are fitted alone (and the best two together), warm
+   started from the nominal fit, the nominal parameters re-estimated with them; the other
+   candidates are held at their null by a prior (one compiled circuit for all fits). A
+   nominal control fit runs the same iterations without any candidate.
+5. **Acceptance** -- quasi-likelihood ratio tests at level ``alpha`` on the training
+   windows and on the held-out tests' windows (simulated from measured states, nothing
+   re-estimated): 2 (L_nominal - L_candidate) / phi >= chi2_k(1 - alpha), with the
+   over-dispersion phi the nominal loss per residual (McCullagh and Nelder 1989, sec 9.2).
+   Both must pass. When nothing passes the conclusion is ``none``.
+
+The report follows ``docs/spec/diagnosis-report.md`` (``report.json``), with ``report.md``
+and figures beside it.
+"""
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .batch import measured
+from .circuit import Circuit, thesis_circuit
+from .effects import LIBRARY, SensorOffsets, make_effect
+from .fit import (FIT_SETTINGS, Parametrisation, SparseLM, _sigmas, _write_json, make_windows, metrics,
+                  noise_level, simulate_tests)
+from .recording import Recording
+
+#: Nominal parameters re-estimated in every fit of the diagnosis (the thesis's identified
+#: quantities; u_neutral is held: freeing it is the valve_null_offset candidate).
+NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.beta", "friction", "cylinder.dead_volumes", "effects")
+_PIN = 1e12
+SIGNAL_UNITS = {"p_vessel": "Pa", "p_A": "Pa", "p_B": "Pa", "x": "m", "F": "N"}
+
+
+# ----------------------------------------------------------------------------- split
+
+def diagnosis_split(rec: Recording) -> tuple[list, list]:
+    """Deterministic cross-validation split across tests: per configuration, tests sorted by
+    kind and id, every third (from the second) held out; a configuration with two tests
+    holds out one, with one test none."""
+    by_conf = {}
+    for tid, t in rec.tests.items():
+        by_conf.setdefault(t.configuration, []).append(tid)
+    train, held = [], []
+    for ids in by_conf.values():
+        ids = sorted(ids, key=lambda i: (rec.tests[i].kind, i))
+        h = ids[1::3] if len(ids) >= 3 else ids[1:]
+        held += h
+        train += [i for i in ids if i not in h]
+    return sorted(train), sorted(held)
+
+
+# ----------------------------------------------------------------------------- regimes
+
+def regime(test, sl: slice) -> str:
+    """Operating regime of the samples ``sl`` of a test, from the measured signals: command
+    step / small or large opening / choked or subsonic (valve), rest / velocity reversal /
+    acceleration / deceleration / near a stroke end / mid-stroke / high or low pressure
+    (piston)."""
+    d = test.data
+    t = d["t"][sl]
+    tags = []
+    if "u" in d:
+        u = d["u"][sl]
+        if np.ptp(u) > 0.05:
+            tags.append("command step")
+        tags.append("small opening" if np.median(np.abs(u - 5.0)) < 1.0 else "large opening")
+        if "p_supply" in d:
+            p_s = np.median(d["p_supply"][sl])
+            p = d.get("p_vessel", d.get("p_A"))
+            if p is not None:
+                pm = np.median(p[sl])
+                ratio = min(pm / p_s, 1.0e5 / pm) if pm > 0 else 1.0
+                tags.append("choked" if ratio < 0.528 else "subsonic")
+                if np.ptp(p[sl]) < 2e3 and np.ptp(u) <= 0.05:
+                    tags.append("rest")
+    if "x" in d and test.configuration in ("cylinder_free", "cylinder_driven"):
+        x = d["x"][sl]
+        if len(x) >= 5:
+            v = np.gradient(_smooth(x, 5), t)
+            a = np.gradient(_smooth(v, 5), t)
+            vmax = np.max(np.abs(v))
+            if vmax < 2e-3:
+                tags.append("rest")
+            else:
+                big = np.abs(v) > 0.1 * vmax
+                if np.any(np.diff(np.sign(v[big])) != 0):
+                    tags.append("velocity reversal")
+                va = np.mean(v * a)
+                tags.append("acceleration" if va > 0 else "deceleration")
+            tags.append("near a stroke end" if np.max(np.abs(x)) > 0.07 else "mid-stroke")
+        if "p_A" in d:
+            pg = 0.5 * (np.mean(d["p_A"][sl]) + np.mean(d.get("p_B", d["p_A"])[sl])) - 1.0e5
+            tags.append("high pressure" if pg > 3e5 else "low pressure" if pg < 1.5e5 else "medium pressure")
+    seen = []
+    for tg in tags:
+        if tg not in seen:
+            seen.append(tg)
+    return ", ".join(seen)
+
+
+def _smooth(y, n):
+    if len(y) < n:
+        return y
+    k = np.ones(n) / n
+    return np.convolve(np.pad(y, (n // 2, n - 1 - n // 2), mode="edge"), k, mode="valid")
+
+
+def locate_mismatch(rec: Recording, sims: dict, window_s: float = 0.25, threshold: float = 2.0,
+                    max_windows: int = 30) -> list[dict]:
+    """Windows where the residual is structured rather than noise: the RMS residual of a
+    window (``window_s``, half-overlapping) over the signal's noise level (estimated from the
+    measured data) above ``threshold``; the highest-scoring windows of every test and signal,
+    with their regimes, best first."""
+    out = []
+    for tid, s in sims.items():
+        test = rec.tests[tid]
+        t = test.data["t"]
+        fs = 1.0 / float(np.median(np.diff(t)))
+        n = max(5, int(round(window_s * fs)))
+        for name, y in measured(test).items():
+            if name not in s:
+                continue
+            r = np.asarray(s[name]) - y
+            sigma = max(noise_level(y), 1e-12)
+            for start in range(0, max(1, len(t) - n + 1), n // 2):
+                sl = slice(start, start + n)
+                score = float(np.sqrt(np.mean(r[sl] ** 2)) / sigma)
+                if score > threshold:
+                    out.append({"test": tid, "signal": name, "t_start": float(t[sl][0]), "t_end": float(t[sl][-1]),
+                                "regime": regime(test, sl), "score": score})
+    out.sort(key=lambda m: -m["score"])
+    # Keep at most three windows per test and signal, so one bad test does not fill the list.
+    kept, count = [], {}
+    for m in out:
+        key = (m["test"], m["signal"])
+        if count.get(key, 0) < 3:
+            kept.append(m)
+            count[key] = count.get(key, 0) + 1
+        if len(kept) >= max_windows:
+            break
+    return kept
+
+
+# ----------------------------------------------------------------------------- fitting helpers
+
+@dataclasses.dataclass
+class _Problem:
+    """The all-candidates circuit, its parametrisation and the windows of a set of tests."""
+
+    base: Circuit
+    param: Parametrisation
+    names: list
+    effect_slices: dict  # effect name -> indices into theta
+
+
+def _all_candidates(circuit: Circuit, names) -> Circuit:
+    """The circuit with its sensor offsets (added at zero if absent) and the named candidates
+    at their null."""
+    old = {e.name: e for e in circuit.effects}
+    effects = (old.get("sensor_offsets", SensorOffsets()),) + tuple(make_effect(n) for n in names)
+    return eqx.tree_at(lambda c: c.effects, circuit, effects)
+
+
+def _problem(circuit: Circuit, candidates) -> _Problem:
+    base = _all_candidates(circuit, candidates)
+    param = Parametrisation(base, NOMINAL_GROUPS)
+    names = param.names()
+    sl = {}
+    for e in base.effects:
+        sl[e.name] = np.asarray([i for i, n in enumerate(names) if n.startswith(f"effects.{e.name}.")], int)
+    return _Problem(base, param, names, sl)
+
+
+def _only(circuit: Circuit, names) -> Circuit:
+    """The circuit with only the sensor offsets and the named effects (the others, at their
+    null, are dropped: same model, cheaper to simulate)."""
+    keep = tuple(e for e in circuit.effects if e.name == "sensor_offsets" or e.name in names)
+    return eqx.tree_at(lambda c: c.effects, circuit, keep)
+
+
+def _theta_at(prob: _Problem, values: dict) -> np.ndarray:
+    """theta of the problem's base circuit with the named effects set to ``values``
+    (effect name -> field -> value)."""
+    c = prob.base
+    effects = list(c.effects)
+    for k, e in enumerate(effects):
+        if e.name in values:
+            effects[k] = type(e)(**{f: jnp.asarray(v, dtype=float) for f, v in {**e.values(), **values[e.name]}.items()})
+    return np.array(prob.param.pack(eqx.tree_at(lambda cc: cc.effects, c, tuple(effects))))
+
+
+class _Fitter:
+    """SparseLM runs on one set of windows with chosen candidates free and the rest pinned."""
+
+    def __init__(self, prob: _Problem, rec, ids, sigmas, window, window_states=True):
+        self.prob = prob
+        self.batches = make_windows(rec, ids, window, residual_rate=50.0)
+        self.sigmas = sigmas
+        self.window_states = window_states
+        self._lm = {}
+
+    def lm(self, free: tuple) -> SparseLM:
+        if free not in self._lm:
+            pin = np.zeros(len(self.prob.names))
+            for name, idx in self.prob.effect_slices.items():
+                if name != "sensor_offsets" and name not in free:
+                    pin[idx] = _PIN
+            self._lm[free] = SparseLM(self.prob.param, self.prob.base, self.batches, self.sigmas, FIT_SETTINGS,
+                                      self.window_states, table_prior=False, pin=pin)
+        return self._lm[free]
+
+    def full(self, theta, states: dict, free=()) -> jnp.ndarray:
+        lm = self.lm(free)
+        loc = np.array([float(states.get(n, 0.0)) for n in lm.local_names])
+        return jnp.asarray(np.concatenate([np.asarray(theta), loc]))
+
+    def loss(self, theta, states, free=()) -> float:
+        """Data loss 1/2 sum r^2 over the windows (priors left out)."""
+        lm = self.lm(free)
+        full = self.full(theta, states, free)
+        return lm.loss(full) - lm._prior(full)
+
+    def n_residuals(self) -> int:
+        return int(sum(b.mask.sum() * len(b.targets) for b in self.batches))
+
+    def run(self, theta, states, free, max_steps, log):
+        lm = self.lm(free)
+        lm.theta0 = np.concatenate([np.asarray(theta), np.zeros(lm.L)])  # pins hold the start values
+        full = self.full(theta, states, free)
+        full, history, it, converged, _ = lm.run(full, max_steps, log)
+        P = len(self.prob.names)
+        new_states = dict(zip(lm.local_names, np.asarray(full[P:]).tolist()))
+        return np.asarray(full[:P]), new_states, history, it, converged
+
+
+def _chi2_sf(x, k):
+    """Upper tail of the chi-square distribution with k degrees of freedom."""
+    from jax.scipy.special import gammaincc
+
+    return float(gammaincc(0.5 * k, 0.5 * max(float(x), 0.0)))
+
+
+def _chi2_quantile(p, k):
+    """x with P(chi2_k > x) = 1 - p, by bisection on the upper tail."""
+    lo, hi = 0.0, 10.0 * k + 100.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if _chi2_sf(mid, k) > 1.0 - p:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candidates, log=print) -> list[dict]:
+    """Gauss-Newton (score) statistic of every candidate, from one Jacobian pass at the
+    candidates' probe magnitudes and the residuals of the nominal fit (see the module doc)."""
+    probe = {n: LIBRARY[n].probe for n in candidates}
+    theta_probe = _theta_at(prob, probe)
+    theta_probe[prob.effect_slices["sensor_offsets"]] = np.asarray(theta_nom)[prob.effect_slices["sensor_offsets"]]
+    nominal_idx = np.ones(len(prob.names), bool)
+    for n in candidates:
+        nominal_idx[prob.effect_slices[n]] = False
+    theta_probe[nominal_idx] = np.asarray(theta_nom)[nominal_idx]
+    lm = fitter.lm(tuple(candidates))
+    full_p = fitter.full(theta_probe, states, tuple(candidates))
+    full_0 = fitter.full(theta_nom, states, tuple(candidates))
+    t0 = time.time()
+    f0, A, g = lm.normal_equations(full_p, prior=False, residual_at=full_0)
+    log(f"  score pass: {len(prob.names)} parameters + {lm.L} window states, {time.time() - t0:.1f} s")
+    P = len(prob.names)
+    # Window-state prior (as in every fit) on the nuisance block.
+    A = A.copy()
+    loc = np.arange(P, P + lm.L)
+    A[loc, loc] += lm.prior_w
+    g = g.copy()
+    g[loc] += lm.prior_w * np.asarray(full_0)[P:]
+    eff_idx = np.concatenate([prob.effect_slices[n] for n in candidates])
+    nuis = np.setdiff1d(np.arange(P + lm.L), eff_idx)
+    # Nuisance parameters with no curvature (entries no window informs) are left out.
+    d = np.diag(A)
+    nuis = nuis[d[nuis] > 1e-12 * max(d.max(), 1e-300)]
+    Ann = A[np.ix_(nuis, nuis)] + 1e-9 * np.diag(np.diag(A)[nuis])
+    X = np.linalg.solve(Ann, np.column_stack([A[np.ix_(nuis, eff_idx)], g[nuis]]))
+    lower = prob.param.bounds()[0]
+    n_res = fitter.n_residuals()
+    phi = max(2.0 * f0 / n_res, 1e-12)
+    col = {int(i): j for j, i in enumerate(eff_idx)}
+    out = []
+    for n in candidates:
+        idx = prob.effect_slices[n]
+        cols = np.array([col[int(i)] for i in idx])
+        S = A[np.ix_(idx, idx)] - A[np.ix_(idx, nuis)] @ X[:, cols]
+        s = g[idx] - A[np.ix_(idx, nuis)] @ X[:, -1]
+        keep = np.diag(S) > 1e-12 * max(np.max(np.abs(np.diag(S))), 1e-300)
+        # Magnitudes whose null sits on their lower bound (>= 0) cannot take a negative step
+        # from it: such entries are held at the null (active set).
+        nonneg = lower[idx] == 0.0
+        step = np.zeros(len(idx))
+        for _ in range(len(idx) + 1):
+            step = np.zeros(len(idx))
+            if keep.any():
+                step[keep] = -np.linalg.lstsq(S[np.ix_(keep, keep)], s[keep], rcond=1e-12)[0]
+            neg = keep & nonneg & (step < 0)
+            if not neg.any():
+                break
+            keep &= ~neg
+        stat = max(float(-s[keep] @ step[keep]), 0.0) if keep.any() else 0.0  # s^T S^-1 s
+        k = max(int(len(idx)), 1)
+        out.append({"effect": n, "score": stat, "score_quasi": stat / phi, "df": k,
+                    "p_value": _chi2_sf(stat / phi, k), "z": (stat / phi - k) / np.sqrt(2.0 * k)})
+    out.sort(key=lambda r: -r["z"])
+    for rank, r in enumerate(out, 1):
+        r["rank"] = rank
+    return out
+
+
+# ----------------------------------------------------------------------------- the pipeline
+
+def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: int = 3, alpha: float = 1e-3,
+             max_steps: int = 20, candidate_steps: int = 8, window: float = 1.0, log=print,
+             plots: bool = True, start: Circuit | None = None) -> dict:
+    """Run the whole diagnosis on a recording; returns the report (and writes it, with
+    figures and ``report.md``, to ``out`` when given). ``candidates``: effect names to
+    consider (default: every effect of the library that acts in a configuration the
+    recording has)."""
+    t_start = time.time()
+    out = Path(out) if out is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    train, held = diagnosis_split(rec)
+    confs = {rec.tests[t].configuration for t in rec.tests}
+    if candidates is None:
+        candidates = [n for n, cls in LIBRARY.items() if set(cls.configurations) & confs]
+    candidates = list(candidates)
+    log(f"kneeid diagnose: {len(rec.tests)} tests ({len(train)} fitted, {len(held)} held out); "
+        f"{len(candidates)} candidate effects")
+    circuit = start if start is not None else thesis_circuit()
+    sigmas = _sigmas(rec, list(rec.tests))
+
+    # 1. nominal fit ----------------------------------------------------------------
+    free_rod = [t for t in train if rec.tests[t].configuration == "cylinder_free"]
+    if free_rod:
+        from .classic import initial_friction_from_map
+
+        try:
+            circuit, _ = initial_friction_from_map(circuit, rec, free_rod, log=lambda s: None)
+        except Exception as e:  # noqa: BLE001 - the map is only a start
+            log(f"  friction map skipped: {e}")
+    # The nominal model is fitted as its own (cheaper) circuit: thesis + sensor offsets.
+    nom_prob = _problem(circuit, [])
+    nom_train = _Fitter(nom_prob, rec, train, sigmas, window)
+    log("step 1: nominal fit (thesis model + sensor offsets)")
+    th_n, states, hist, it, conv = nom_train.run(_theta_at(nom_prob, {}), {}, (), max_steps, log)
+    nominal = nom_prob.param.unpack(jnp.asarray(th_n), nom_prob.base)
+    prob = _problem(nominal, candidates)
+    theta_nom = _theta_at(prob, {})
+    fit_train = _Fitter(prob, rec, train, sigmas, window)
+    fit_held = _Fitter(prob, rec, held, sigmas, window, window_states=False) if held else None
+    nom_held = _Fitter(nom_prob, rec, held, sigmas, window, window_states=False) if held else None
+    L_nom = nom_train.loss(th_n, states)
+    L_held_nom = nom_held.loss(th_n, {}) if nom_held else 0.0
+
+    # 2. mismatch ---------------------------------------------------------------------
+    log("step 2: locating the mismatch")
+    ids = [t for t in rec.tests]
+    sims_nom = simulate_tests(nominal, rec, ids)
+    m_nom = metrics(rec, sims_nom)
+    mismatch = locate_mismatch(rec, sims_nom)
+    log(f"  {len(mismatch)} windows with structured residuals"
+        + (f"; worst {mismatch[0]['test']} {mismatch[0]['signal']} at {mismatch[0]['t_start']:.2f} s "
+           f"({mismatch[0]['regime']}), {mismatch[0]['score']:.1f}x noise" if mismatch else ""))
+
+    # 3. ranking ----------------------------------------------------------------------
+    log("step 3: ranking candidate physics by their Gauss-Newton score")
+    ranking = score_candidates(prob, fit_train, theta_nom, states, candidates, log=log)
+    for r in ranking:
+        log(f"  {r['rank']:2d}. {r['effect']:30s} score {r['score']:12.1f}  z {r['z']:10.1f}  (df {r['df']})")
+
+    # 4. modelling --------------------------------------------------------------------
+    log("step 4: fitting the top candidates, warm-started from the nominal fit")
+    n_train = fit_train.n_residuals()
+    n_held = fit_held.n_residuals() if fit_held else 0
+    phi = max(2.0 * L_nom / max(n_train, 1), 1e-12)
+    phi_h = max(2.0 * L_held_nom / max(n_held, 1), 1e-12) if n_held else 1.0
+    log("  nominal control fit (no candidate) for the same iterations")
+    th_c, st_c, _, _, _ = nom_train.run(th_n, states, (), candidate_steps, lambda s: None)
+    L_ctrl = nom_train.loss(th_c, st_c)
+    L_held_ctrl = nom_held.loss(th_c, {}) if nom_held else 0.0
+    control = nom_prob.param.unpack(jnp.asarray(th_c), nom_prob.base)
+    fits = {}
+    chosen = [r["effect"] for r in ranking[:top]]
+
+    def fit_combo(combo):
+        # Each candidate (or pair) is fitted as its own circuit: control fit + the candidates,
+        # started at their probe magnitudes (several have no gradient at the null).
+        cp = _problem(control, list(combo))
+        tr = _Fitter(cp, rec, train, sigmas, window)
+        th0 = _theta_at(cp, {n: LIBRARY[n].probe for n in combo})
+        th, st, hist_c, it_c, _ = tr.run(th0, st_c, tuple(combo), candidate_steps, lambda s: None)
+        L = tr.loss(th, st, tuple(combo))
+        Lh = _Fitter(cp, rec, held, sigmas, window, window_states=False).loss(th, {}, tuple(combo)) if held else L_held_ctrl
+        k = int(sum(len(cp.effect_slices[n]) for n in combo))
+        lr = 2.0 * (L_ctrl - L) / phi
+        lr_h = 2.0 * (L_held_ctrl - Lh) / phi_h
+        crit = _chi2_quantile(1.0 - alpha, k)
+        res = {"combo": list(combo), "theta": th, "states": st, "loss": L, "loss_held": Lh, "k": k,
+               "lr_train": lr, "lr_held": lr_h, "critical": crit, "problem": cp, "fitter": tr,
+               "circuit": cp.param.unpack(jnp.asarray(th), cp.base),
+               "accepted": bool(lr >= crit and (lr_h >= crit if held else True))}
+        log(f"  {'+'.join(combo):40s} train LR {lr:10.1f}  held-out LR {lr_h:10.1f}  (chi2 crit {crit:.1f}, "
+            f"k {k}) -> {'accepted' if res['accepted'] else 'rejected'}")
+        return res
+
+    for n in chosen:
+        fits[(n,)] = fit_combo((n,))
+    acc = [n for n in chosen if fits[(n,)]["accepted"]]
+    acc.sort(key=lambda n: -fits[(n,)]["lr_held"])
+    conclusion_effects = acc[:1]
+    if len(acc) >= 2:
+        pair = tuple(acc[:2])
+        fits[pair] = fit_combo(pair)
+        single = fits[(acc[0],)]
+        k2 = fits[pair]["k"] - single["k"]
+        crit2 = _chi2_quantile(1.0 - alpha, k2)
+        lr2 = 2.0 * (single["loss"] - fits[pair]["loss"]) / phi
+        lr2_h = 2.0 * (single["loss_held"] - fits[pair]["loss_held"]) / phi_h
+        log(f"  second effect given the first: train LR {lr2:.1f}, held-out LR {lr2_h:.1f} (crit {crit2:.1f})")
+        if lr2 >= crit2 and (lr2_h >= crit2 or not fit_held):
+            conclusion_effects = list(pair)
+
+    # 5. report -----------------------------------------------------------------------
+    log("step 5: before/after and the report")
+    best_key = tuple(conclusion_effects)
+    final_fit = fits.get(best_key)
+    sims_after = {}
+    if final_fit is not None:
+        c_after = final_fit["circuit"]
+        sims_after = simulate_tests(c_after, rec, ids)
+    findings = []
+    by_effect = {r["effect"]: r for r in ranking}
+    for r in ranking:
+        n = r["effect"]
+        f = fits.get((n,))
+        entry = {"effect": n, "accepted": bool(n in conclusion_effects), "rank": r["rank"],
+                 "score": r["score"], "z": r["z"], "df": r["df"]}
+        if f is not None:
+            c_n = f["circuit"]
+            eff = next(e for e in c_n.effects if e.name == n)
+            entry["parameters"] = {k: v for k, v in eff.values().items()}
+            entry["test"] = {"train_lr": f["lr_train"], "heldout_lr": f["lr_held"], "critical": f["critical"],
+                             "alpha": alpha, "df": f["k"], "overdispersion_train": phi, "overdispersion_heldout": phi_h}
+            sims_n = sims_after if (n,) == best_key and sims_after else simulate_tests(c_n, rec, ids)
+            entry["improvement"] = _improvement(rec, m_nom, metrics(rec, sims_n), held)
+            entry["uncertainty"] = _effect_stderr(f["fitter"], f["problem"], f, n, phi)
+        else:
+            entry["parameters"] = {}
+        entry["evidence"] = _evidence(n, entry, r, mismatch, f)
+        findings.append(entry)
+    if not conclusion_effects:
+        findings.append({"effect": "none", "accepted": True, "rank": len(findings) + 1,
+                         "evidence": "No candidate improved both the fitted and the held-out tests beyond what its "
+                                     f"extra parameters buy by chance (quasi-likelihood ratio tests at alpha = {alpha:g}).",
+                         "parameters": {}})
+    conclusion = "+".join(conclusion_effects) if conclusion_effects else "none"
+    report = {
+        "format": "kneeid-diagnosis", "format_version": 1, "recording": rec.path,
+        "baseline": {"model": "thesis (extended flow function, constant Cd, Stribeck friction) + sensor offsets",
+                     "metrics": m_nom, "summary": _summary(m_nom)},
+        "mismatch": mismatch,
+        "findings": findings,
+        "conclusion": conclusion,
+        "split": {"train": train, "heldout": held},
+        "nominal_fit": {"iterations": it, "converged": bool(conv), "loss": L_nom, "loss_heldout": L_held_nom,
+                        "residuals": n_train, "residuals_heldout": n_held,
+                        "parameters": {k: float(v) for k, v in zip(nom_prob.names, th_n) if k.startswith("effects.sensor")}},
+        "after": {"model": conclusion, "metrics": metrics(rec, sims_after) if sims_after else m_nom,
+                  "summary": _summary(metrics(rec, sims_after)) if sims_after else _summary(m_nom)},
+        "seconds": time.time() - t_start,
+    }
+    if out is not None:
+        _write_json(out / "report.json", report)
+        (out / "report.md").write_text(report_markdown(report))
+        if plots:
+            _plots(out, rec, sims_nom, sims_after, mismatch, ranking, conclusion, held)
+        log(f"wrote {out / 'report.json'} ({time.time() - t_start:.0f} s)")
+    log(f"conclusion: {conclusion}")
+    return report
+
+
+def _summary(m: dict) -> dict:
+    acc = {}
+    for tid, d in m.items():
+        for k, v in d.items():
+            acc.setdefault(k, []).append(v["mae"])
+    return {k: {"mae": float(np.median(v))} for k, v in acc.items()}
+
+
+def _improvement(rec, before: dict, after: dict, held) -> dict:
+    """Before/after MAE (mean over tests) of the signal whose held-out MAE improves most in
+    relative terms (all tests if nothing is held out)."""
+    best = None
+    for name in SIGNAL_UNITS:
+        tr = [t for t in before if name in before[t] and t not in held]
+        he = [t for t in before if name in before[t] and t in held]
+        if not tr and not he:
+            continue
+        mb = lambda ids, m: float(np.mean([m[t][name]["mae"] for t in ids])) if ids else float("nan")
+        row = {"signal": name, "mae_before": mb(tr, before), "mae_after": mb(tr, after),
+               "heldout_mae_before": mb(he, before), "heldout_mae_after": mb(he, after)}
+        key = (row["heldout_mae_after"] / row["heldout_mae_before"]) if he else (row["mae_after"] / row["mae_before"])
+        if best is None or key < best[0]:
+            best = (key, row)
+    return best[1] if best else {}
+
+
+def _effect_stderr(fitter, prob, f, name, phi) -> dict:
+    """Standard errors of the effect's parameters (SI) from the Gauss-Newton curvature at its
+    fit, scaled by the over-dispersion, conditional on the nominal parameters."""
+    try:
+        lm = fitter.lm(tuple(f["combo"]))
+        full = fitter.full(f["theta"], f["states"], tuple(f["combo"]))
+        _, A, _ = lm.normal_equations(full, prior=False)
+        idx = prob.effect_slices[name]
+        cov = np.linalg.pinv(A[np.ix_(idx, idx)], rcond=1e-12) * phi
+        se_theta = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    except Exception:  # noqa: BLE001 - an uncertainty is a report, never a failure
+        return {}
+    out, i = {}, 0
+    cls = LIBRARY[name]
+    for fld, (kind, scale) in cls.parameters.items():
+        n = int(np.size(cls.null[fld]))
+        vals = se_theta[i:i + n] * (scale if kind != "log" else 1.0)
+        out[fld + ("_se" if kind != "log" else "_se_log")] = vals.tolist() if n > 1 else float(vals[0])
+        i += n
+    return out
+
+
+def _evidence(name, entry, r, mismatch, f) -> str:
+    """Plain sentences: where the mismatch is, the score, and the fit's tests."""
+    cls = LIBRARY[name]
+    hits = [m for m in mismatch if any(tag in m["regime"] for tag in cls.regimes)]
+    s = [f"Ranked {r['rank']} by its Gauss-Newton score ({r['score']:.1f}, {r['df']} parameter(s), "
+         f"z = {r['z']:.1f} after the over-dispersion of the nominal fit)."]
+    if mismatch:
+        s.append(f"{len(hits)} of the {len(mismatch)} located mismatch windows lie in the regimes this effect "
+                 f"acts in ({', '.join(cls.regimes)})"
+                 + (f", e.g. {hits[0]['test']} {hits[0]['signal']} at {hits[0]['t_start']:.2f}-{hits[0]['t_end']:.2f} s "
+                    f"({hits[0]['score']:.1f}x the noise)." if hits else "."))
+    if f is not None:
+        imp = entry.get("improvement", {})
+        s.append(f"Fitted with the nominal parameters re-estimated: the likelihood-ratio statistic is "
+                 f"{f['lr_train']:.1f} on the fitted tests and {f['lr_held']:.1f} on the held-out tests against a "
+                 f"critical {f['critical']:.1f}, so the effect is {'accepted' if f['accepted'] else 'not supported'}.")
+        if imp:
+            unit = SIGNAL_UNITS.get(imp["signal"], "")
+            s.append(f"{imp['signal']} MAE {imp['mae_before']:.4g} -> {imp['mae_after']:.4g} {unit} on the fitted "
+                     f"tests, {imp['heldout_mae_before']:.4g} -> {imp['heldout_mae_after']:.4g} {unit} held out.")
+    else:
+        s.append("Not fitted (below the top candidates).")
+    return " ".join(s)
+
+
+def report_markdown(rep: dict) -> str:
+    lines = [f"# Diagnosis of {rep['recording']}", "", f"**Conclusion: {rep['conclusion']}**", ""]
+    lines += ["## Baseline (nominal fit)", "", "| signal | median MAE |", "|---|---|"]
+    for k, v in rep["baseline"]["summary"].items():
+        lines.append(f"| {k} | {v['mae']:.4g} {SIGNAL_UNITS.get(k, '')} |")
+    lines += ["", "## Where the nominal model misses", "", "| test | signal | t (s) | regime | RMS / noise |",
+              "|---|---|---|---|---|"]
+    for m in rep["mismatch"][:15]:
+        lines.append(f"| {m['test']} | {m['signal']} | {m['t_start']:.2f}-{m['t_end']:.2f} | {m['regime']} | {m['score']:.1f} |")
+    lines += ["", "## Candidates", "", "| rank | effect | score | accepted | parameters |", "|---|---|---|---|---|"]
+    for f in rep["findings"]:
+        pars = ", ".join(f"{k}={np.round(v, 6) if not isinstance(v, list) else np.round(v, 4).tolist()}"
+                         for k, v in f.get("parameters", {}).items())
+        lines.append(f"| {f['rank']} | {f['effect']} | {f.get('score', float('nan')):.1f} | {f['accepted']} | {pars} |")
+    lines += ["", "## Evidence", ""]
+    for f in rep["findings"]:
+        if f.get("evidence"):
+            lines.append(f"- **{f['effect']}**: {f['evidence']}")
+    lines += ["", f"Runtime {rep['seconds']:.0f} s.", ""]
+    return "\n".join(lines)
+
+
+def _plots(out, rec, sims_nom, sims_after, mismatch, ranking, conclusion, held):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .plots import save
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    names = [r["effect"] for r in ranking][::-1]
+    ax.barh(names, [max(r["z"], 0.1) for r in ranking][::-1], color="tab:blue")
+    ax.set_xscale("log")
+    ax.set_xlabel("score z (log)")
+    ax.set_title(f"candidate ranking; conclusion: {conclusion}")
+    save(fig, out / "ranking.png")
+    # Located windows: residual of the worst tests, windows shaded.
+    worst = []
+    for m in mismatch:
+        if (m["test"], m["signal"]) not in worst:
+            worst.append((m["test"], m["signal"]))
+        if len(worst) >= 4:
+            break
+    if worst:
+        fig, axes = plt.subplots(len(worst), 1, figsize=(8, 2.2 * len(worst)), squeeze=False)
+        for ax, (tid, sig) in zip(axes[:, 0], worst):
+            d = rec.tests[tid].data
+            ax.plot(d["t"], np.asarray(sims_nom[tid][sig]) - d[sig], lw=0.7, label="nominal")
+            if sims_after:
+                ax.plot(d["t"], np.asarray(sims_after[tid][sig]) - d[sig], lw=0.7, label=f"+ {conclusion}")
+            for m in mismatch:
+                if m["test"] == tid and m["signal"] == sig:
+                    ax.axvspan(m["t_start"], m["t_end"], color="tab:red", alpha=0.15)
+            ax.set_ylabel(f"{sig} residual ({SIGNAL_UNITS.get(sig, '')})")
+            ax.set_title(f"{tid}{' (held out)' if tid in held else ''}", fontsize=8)
+            ax.legend(fontsize=7)
+        axes[-1, 0].set_xlabel("t (s)")
+        save(fig, out / "mismatch.png")
+    if sims_after:
+        # Before/after on the held-out test the conclusion improves most.
+        best, gain = None, 0.0
+        for tid in held or list(rec.tests):
+            for sig, y in measured(rec.tests[tid]).items():
+                b = np.mean(np.abs(np.asarray(sims_nom[tid][sig]) - y))
+                a = np.mean(np.abs(np.asarray(sims_after[tid][sig]) - y))
+                if b > 0 and (b - a) / b > gain:
+                    best, gain = (tid, sig), (b - a) / b
+        if best:
+            tid, sig = best
+            d = rec.tests[tid].data
+            fig, ax = plt.subplots(figsize=(8, 3.5))
+            ax.plot(d["t"], d[sig], "k", lw=0.6, label="measured")
+            ax.plot(d["t"], sims_nom[tid][sig], lw=0.8, label="nominal")
+            ax.plot(d["t"], sims_after[tid][sig], lw=0.8, label=f"+ {conclusion}")
+            ax.set_xlabel("t (s)")
+            ax.set_ylabel(f"{sig} ({SIGNAL_UNITS.get(sig, '')})")
+            ax.set_title(f"{tid}: before / after ({100 * gain:.0f} % lower MAE)")
+            ax.legend(fontsize=8)
+            save(fig, out / "before_after.png")
+
+
+def run_diagnose_cli(args):
+    from .recording import read_recording
+
+    rec = read_recording(args.file)
+    out = Path(args.out)
+    if (out / "report.json").exists() and not getattr(args, "force", False):
+        raise SystemExit(f"kneeid diagnose: {out / 'report.json'} exists (use --force to replace it)")
+    log = lambda s: print(s, flush=True)
+    diagnose(rec, out, candidates=args.candidates, top=args.top, alpha=args.alpha, max_steps=args.max_steps,
+             candidate_steps=args.candidate_steps, log=log, plots=not args.no_plots)
+
+
+__all__ = ["diagnose", "diagnosis_split", "locate_mismatch", "regime", "score_candidates", "report_markdown",
+           "NOMINAL_GROUPS"]
+_ = json

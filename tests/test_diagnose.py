@@ -1,0 +1,86 @@
+"""Diagnosis pipeline: split, regimes, mismatch location, tests; one end-to-end run (slow)."""
+
+import numpy as np
+import pytest
+
+from kneeid.diagnose import _chi2_quantile, _chi2_sf, diagnosis_split, locate_mismatch, regime
+from kneeid.recording import Recording, Test
+
+
+def _free_rod_test(tid="free", n=400, fs=200.0):
+    t = np.arange(n) / fs
+    x = 0.03 * np.sin(2 * np.pi * 0.5 * t)          # reversals at t = 0.5, 1.5 s
+    u = np.where(t < 1.0, 5.5, 4.5)
+    data = {"t": t, "x": x, "u": u, "p_A": np.full(n, 4e5), "p_B": np.full(n, 4.5e5), "p_supply": np.full(n, 7e5)}
+    return Test(tid, {"kind": "free_rod", "configuration": "cylinder_free"}, data)
+
+
+def test_regimes_name_reversal_rest_steps_and_pressure():
+    test = _free_rod_test()
+    assert "velocity reversal" in regime(test, slice(80, 120))      # around t = 0.5 s
+    assert "command step" in regime(test, slice(190, 210))
+    assert "command step" not in regime(test, slice(0, 50))
+    assert "high pressure" in regime(test, slice(0, 50))
+    assert "mid-stroke" in regime(test, slice(0, 50))
+    still = _free_rod_test()
+    still.data["x"] = np.full(400, 0.075)
+    assert "rest" in regime(still, slice(0, 100)) and "near a stroke end" in regime(still, slice(0, 100))
+
+
+def test_mismatch_is_located_where_the_residual_is_structured(rng):
+    test = _free_rod_test()
+    test.data["x"] = test.data["x"] + 1e-5 * rng.standard_normal(400)
+    rec = Recording(tests={"free": test})
+    sim = test.data["x"].copy() - 1e-5 * rng.standard_normal(400)
+    sim[200:240] += 2e-4                                   # 20x the noise over 0.2 s at t = 1.0-1.2 s
+    found = locate_mismatch(rec, {"free": {"x": sim}}, window_s=0.1)
+    assert found, "nothing located"
+    assert found[0]["signal"] == "x" and 0.9 <= found[0]["t_start"] <= 1.2 and found[0]["score"] > 5
+    # pure noise: nothing above twice the noise level
+    quiet = test.data["x"] + 1e-5 * rng.standard_normal(400)
+    assert locate_mismatch(rec, {"free": {"x": quiet}}, window_s=0.1) == []
+
+
+def test_chi_square_tail_and_quantiles():
+    assert _chi2_quantile(0.95, 1) == pytest.approx(3.8415, abs=1e-3)
+    assert _chi2_quantile(0.999, 2) == pytest.approx(13.816, abs=1e-2)
+    assert _chi2_sf(10.828, 1) == pytest.approx(1e-3, rel=1e-2)
+
+
+def test_split_holds_out_part_of_every_configuration():
+    tests = {}
+    for k in range(6):
+        tests[f"v{k}"] = Test(f"v{k}", {"kind": "orifice_charge", "configuration": "vessel"}, {})
+    for k in range(2):
+        tests[f"f{k}"] = Test(f"f{k}", {"kind": "friction", "configuration": "cylinder_free"}, {})
+    tests["x"] = Test("x", {"kind": "fixed_rod", "configuration": "cylinder_fixed"}, {})
+    train, held = diagnosis_split(Recording(tests=tests))
+    assert set(train) | set(held) == set(tests) and not set(train) & set(held)
+    assert sorted(held) == ["f1", "v1", "v4"]
+    assert "x" in train
+    assert diagnosis_split(Recording(tests=tests)) == (train, held)
+
+
+@pytest.mark.slow
+def test_a_concealed_valve_null_offset_is_found_modelled_and_accepted(tmp_path):
+    """Vessel tests only, three candidates: the hidden 0.05 V null offset ranks first, is
+    accepted on the held-out tests, and its fitted offset is within 30 % of the truth."""
+    import json
+
+    from kneeid.diagnose import diagnose
+    from kneeid.protocols import orifice_protocols
+    from kneeid.rig import VirtualRig
+
+    keep = {"orifice_A_charge_5p4", "orifice_A_charge_7p0", "orifice_B_discharge_5p4", "orifice_A_discharge_4p6",
+            "orifice_B_charge_4p6", "orifice_B_discharge_7p0"}
+    protos = [p for p in orifice_protocols() if p.test_id in keep]
+    rec = VirtualRig(effects={"valve_null_offset": {"offset_V": 0.05}}, seed=5).record(protos, output_rate_hz=200.0)
+    rep = diagnose(rec, tmp_path, candidates=["valve_null_offset", "valve_leakage", "sensor_delay"], top=2,
+                   max_steps=6, candidate_steps=5, log=lambda s: None, plots=True)
+    top = next(f for f in rep["findings"] if f["rank"] == 1)
+    assert top["effect"] == "valve_null_offset"
+    assert rep["conclusion"].split("+")[0] == "valve_null_offset"
+    assert top["parameters"]["offset_V"] == pytest.approx(0.05, rel=0.3)
+    doc = json.loads((tmp_path / "report.json").read_text())
+    assert doc["format"] == "kneeid-diagnosis" and doc["format_version"] == 1
+    assert (tmp_path / "ranking.png").exists() and (tmp_path / "report.md").exists()

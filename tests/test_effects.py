@@ -1,0 +1,137 @@
+"""Candidate physics (kneeid.effects): null = nominal, probe changes the signals, gradients."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from kneeid import make_inputs
+from kneeid.effects import LIBRARY, SensorOffsets, make_effect
+from kneeid.fit import Parametrisation
+from kneeid.gas import P_ATM
+
+FS, CONTROL = 200.0, 100.0
+
+
+def _inputs(conf):
+    t = np.arange(0.0, 1.0, 1.0 / FS)
+    th = np.arange(0.0, 1.0, 1.0 / CONTROL)
+    if conf == "vessel":
+        return make_inputs(t, np.where(th < 0.5, 7.0, 3.0), th, np.full(t.shape, 7e5), channel=0, volume=4e-4,
+                           initial=[P_ATM, P_ATM, 0.0])
+    if conf == "cylinder_driven":
+        return make_inputs(t, [5.0], [0.0], x_drive=0.02 * np.sin(2 * np.pi * 0.5 * t),
+                           p_A_drive=np.full(t.shape, 4e5), piston_area=4.9e-4)
+    return make_inputs(t, 5.1 + 0.8 * np.sin(2 * np.pi * 2.0 * th), th, np.full(t.shape, 7e5),
+                       initial=[4e5, 4.6e5, 0.0])
+
+
+def _with(circuit, *effects):
+    return eqx.tree_at(lambda c: c.effects, circuit, tuple(effects))
+
+
+#: Largest deviation at the null allowed per effect (SI of the signal): exact for every
+#: candidate but the two whose lag needs a state (0.2 ms floor) and the heat-transfer state
+#: (which only changes the solver's step sequence).
+_NULL_TOL = {"frictional_lag": 200.0, "heat_transfer": 5.0, "presliding": 1.0}
+
+
+@pytest.mark.parametrize("conf", ["vessel", "cylinder_fixed", "cylinder_free", "cylinder_driven"])
+def test_every_candidate_reduces_to_the_nominal_model_at_its_null(circuit, conf):
+    inp = _inputs(conf)
+    ref = circuit.simulate(conf, inp).signals
+    for name in LIBRARY:
+        sim = _with(circuit, make_effect(name)).simulate(conf, inp)
+        assert int(sim.result) == 0
+        for k in ref:
+            tol = _NULL_TOL.get(name, 1e-6) * (1e-3 if k == "F" or k == "x" else 1.0)
+            dev = float(np.max(np.abs(np.asarray(sim.signals[k]) - np.asarray(ref[k]))))
+            assert dev <= max(tol, 1e-6), (name, k, dev)
+
+
+@pytest.mark.parametrize("conf", ["vessel", "cylinder_free"])
+def test_every_applicable_candidate_changes_the_signals_at_its_probe(circuit, conf):
+    inp = _inputs(conf)
+    ref = circuit.simulate(conf, inp).signals
+    # At the probe magnitudes the deviation is above the sensor noise floor (0.3 kPa; 10 um).
+    floor = {"p_vessel": 300.0, "p_A": 300.0, "p_B": 300.0, "x": 1e-5}
+    for name, cls in LIBRARY.items():
+        if conf not in cls.configurations or (conf == "vessel" and name == "valve_leakage"):
+            continue
+        sim = _with(circuit, make_effect(name, cls.probe)).simulate(conf, inp)
+        dev = max(float(np.max(np.abs(np.asarray(sim.signals[k]) - np.asarray(ref[k])))) / floor[k] for k in floor if k in ref)
+        assert dev > 1.0, (name, dev)
+
+
+def test_valve_leakage_fills_a_closed_vessel():
+    from kneeid import OrificeTable, thesis_circuit
+
+    closed = OrificeTable.closed()
+    c = eqx.tree_at(lambda c: (c.valve.A_inlet, c.valve.A_exhaust, c.valve.B_inlet, c.valve.B_exhaust),
+                    thesis_circuit(), (closed,) * 4)
+    t = np.arange(0.0, 2.0, 0.01)
+    inp = make_inputs(t, [5.0, 5.0], [0.0, 1.0], np.full(t.shape, 7e5), channel=0, volume=4e-4, initial=[P_ATM, P_ATM, 0.0])
+    g = 1e-11
+    p = np.asarray(_with(c, make_effect("valve_leakage", {"G_kg_s_Pa": g})).simulate("vessel", inp).signals["p_vessel"])
+    # Laminar leak in and out, G (p_s - p) - G (p - P_atm): the vessel relaxes to the mean
+    # of supply and atmosphere with time constant V / (2 G alpha R T) (alpha_in at first).
+    assert p[-1] > P_ATM + 1e3 and p[-1] < 0.5 * (7e5 + P_ATM)
+    rate0 = (p[1] - p[0]) / 0.01
+    expect = 1.4 * 287.0 * 293.15 / 4e-4 * g * (7e5 - P_ATM)
+    assert abs(rate0 / expect - 1) < 0.05
+
+
+def test_sensor_offsets_shift_the_reported_signals(circuit):
+    inp = _inputs("cylinder_fixed")
+    ref = circuit.simulate("cylinder_fixed", inp).signals
+    off = SensorOffsets(o_p_A=250.0, o_p_B=-100.0, o_F=2.0)
+    sim = _with(circuit, off).simulate("cylinder_fixed", inp).signals
+    np.testing.assert_allclose(np.asarray(sim["p_A"]) - np.asarray(ref["p_A"]), 250.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(sim["p_B"]) - np.asarray(ref["p_B"]), -100.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(sim["F"]) - np.asarray(ref["F"]), 2.0, atol=1e-9)
+
+
+def test_effect_parameters_are_trainable_leaves(circuit):
+    c = _with(circuit, SensorOffsets(), make_effect("pressure_dependent_friction", {"kappa": 0.2}),
+              make_effect("sensor_delay", {"delay_s": [0.0, 0.004, 0.0, 0.0, 0.0]}))
+    param = Parametrisation(c, ("effects",))
+    names = param.names()
+    assert "effects.pressure_dependent_friction.kappa" in names
+    assert "effects.sensor_delay.delay_s[1]" in names
+    theta = param.pack(c)
+    back = param.unpack(theta, c)
+    assert float(back.effects[1].kappa) == pytest.approx(0.2)
+    assert float(back.effects[2].delay_s[1]) == pytest.approx(0.004)
+    # Only the effects acting in a configuration are relevant to its tests.
+    rel_vessel = {names[i] for i in param.relevant("vessel", [5.0])}
+    assert "effects.pressure_dependent_friction.kappa" not in rel_vessel
+    assert "effects.sensor_delay.delay_s[0]" in rel_vessel
+
+
+@pytest.mark.parametrize("name,conf,signal", [
+    ("valve_spool_dynamics", "vessel", "p_vessel"),
+    ("tube_dynamics", "vessel", "p_vessel"),
+    ("pressure_dependent_friction", "cylinder_free", "x"),
+    ("frictional_lag", "cylinder_free", "x"),
+    ("heat_transfer", "cylinder_fixed", "p_A"),
+])
+def test_gradient_of_a_candidate_parameter_matches_finite_differences(circuit, name, conf, signal):
+    from kneeid import SolverSettings
+
+    settings = SolverSettings(rtol=1e-10, atol=1e-10, max_steps=200_000)
+    inp = _inputs(conf)
+    cls = LIBRARY[name]
+    field = next(iter(cls.parameters))
+    p0 = float(np.atleast_1d(cls.probe[field])[0])
+
+    def loss(val):
+        e = make_effect(name, {field: val})
+        y = _with(circuit, e).simulate(conf, inp, settings).signals[signal]
+        return jnp.mean((y / (1e5 if signal.startswith("p") else 1e-2)) ** 2)
+
+    g = float(jax.grad(loss)(jnp.asarray(p0)))
+    h = 1e-3 * p0
+    fd = float((loss(p0 + h) - loss(p0 - h)) / (2 * h))
+    assert np.isfinite(g)
+    assert g == pytest.approx(fd, rel=2e-3, abs=1e-12 * abs(fd) + 1e-14)

@@ -99,8 +99,9 @@ def main():
     ap.add_argument("--set", choices=["dev", "heldback"], default="dev")
     ap.add_argument("--out", default="out/scenarios")
     ap.add_argument("--only", nargs="*")
-    ap.add_argument("--max-steps", type=int, default=8)
-    ap.add_argument("--candidate-steps", type=int, default=5)
+    ap.add_argument("--max-steps", type=int, default=20)
+    ap.add_argument("--candidate-steps", type=int, default=6)
+    ap.add_argument("--top", type=int, default=2)
     a = ap.parse_args()
     scen = DEV if a.set == "dev" else HELDBACK
     if a.only:
@@ -119,7 +120,7 @@ def main():
             rec = VirtualRig(effects=effects, seed=seed).record(diagnosis_protocols(), output_rate_hz=200.0)
             write_recording(rec, rec_path)
         rec = read_recording(rec_path)
-        rep = diagnose(rec, out / name, max_steps=a.max_steps, candidate_steps=a.candidate_steps,
+        rep = diagnose(rec, out / name, max_steps=a.max_steps, candidate_steps=a.candidate_steps, top=a.top,
                        log=lambda s: print(f"[{name}] {s}", flush=True))
         top = next(f for f in rep["findings"] if f["rank"] == 1)
         acc = [f for f in rep["findings"] if f["accepted"] and f["effect"] != "none"]

@@ -288,6 +288,8 @@ def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candida
     t0 = time.time()
     f0, A, g = lm.normal_equations(full_p, prior=False, residual_at=full_0)
     log(f"  score pass: {len(prob.names)} parameters + {lm.L} window states, {time.time() - t0:.1f} s")
+    for fl in lm.failures:
+        log(f"  score pass: the solve of {fl['window']} failed ({fl['solver']}); window left out")
     P = len(prob.names)
     # Window-state prior (as in every fit) on the nuisance block.
     A = A.copy()
@@ -300,8 +302,15 @@ def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candida
     # Nuisance parameters with no curvature (entries no window informs) are left out.
     d = np.diag(A)
     nuis = nuis[d[nuis] > 1e-12 * max(d.max(), 1e-300)]
-    Ann = A[np.ix_(nuis, nuis)] + 1e-9 * np.diag(np.diag(A)[nuis])
-    X = np.linalg.solve(Ann, np.column_stack([A[np.ix_(nuis, eff_idx)], g[nuis]]))
+    # Jacobi-scaled, lightly damped solve (the nuisance block mixes areas, friction, offsets
+    # and window states whose curvatures span many decades).
+    dn = np.sqrt(np.diag(A)[nuis])
+    Ann = A[np.ix_(nuis, nuis)] / np.outer(dn, dn) + 1e-9 * np.eye(len(nuis))
+    rhs = np.column_stack([A[np.ix_(nuis, eff_idx)], g[nuis]]) / dn[:, None]
+    X = np.linalg.solve(Ann, rhs) / dn[:, None]
+    if not np.all(np.isfinite(X)) or not np.all(np.isfinite(A[np.ix_(eff_idx, eff_idx)])):
+        log("  score pass: non-finite curvature; candidates with non-finite blocks score 0")
+        X = np.nan_to_num(X)
     lower = prob.param.bounds()[0]
     n_res = fitter.n_residuals()
     phi = max(2.0 * f0 / n_res, 1e-12)
@@ -327,8 +336,12 @@ def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candida
             keep &= ~neg
         stat = max(float(-s[keep] @ step[keep]), 0.0) if keep.any() else 0.0  # s^T S^-1 s
         k = max(int(len(idx)), 1)
+        # The linearised estimate of the candidate's parameters (theta units, from its null):
+        # a start for its fit.
+        estimate = np.asarray(theta_nom)[idx] + step
         out.append({"effect": n, "score": stat, "score_quasi": stat / phi, "df": k,
-                    "p_value": _chi2_sf(stat / phi, k), "z": (stat / phi - k) / np.sqrt(2.0 * k)})
+                    "p_value": _chi2_sf(stat / phi, k), "z": (stat / phi - k) / np.sqrt(2.0 * k),
+                    "confounded": bool(not keep.any()), "estimate": estimate.tolist()})
     out.sort(key=lambda r: -r["z"])
     for rank, r in enumerate(out, 1):
         r["rank"] = rank
@@ -371,7 +384,19 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     nom_prob = _problem(circuit, [])
     nom_train = _Fitter(nom_prob, rec, train, sigmas, window)
     log("step 1: nominal fit (thesis model + sensor offsets)")
-    th_n, states, hist, it, conv = nom_train.run(_theta_at(nom_prob, {}), {}, (), max_steps, log)
+    saved = out / "nominal.npz" if out is not None else None
+    if saved is not None and saved.exists() and list(np.load(saved)["names"]) == nom_prob.names:
+        z = np.load(saved)
+        th_n, it, conv = np.asarray(z["theta"]), int(z["iterations"]), bool(z["converged"])
+        states = dict(zip([str(k) for k in z["state_names"]], z["state_values"].tolist()))
+        log(f"  resumed the nominal fit from {saved}")
+    else:
+        th_n, states, hist, it, conv = nom_train.run(_theta_at(nom_prob, {}), {}, (), max_steps, log)
+        if saved is not None:  # kept: a rerun (or a crash after this point) does not refit
+            tmp = saved.with_name("nominal.tmp.npz")
+            np.savez(tmp, theta=th_n, names=np.asarray(nom_prob.names), iterations=it, converged=conv,
+                     state_names=np.asarray(list(states)), state_values=np.asarray(list(states.values())))
+            tmp.replace(saved)
     nominal = nom_prob.param.unpack(jnp.asarray(th_n), nom_prob.base)
     prob = _problem(nominal, candidates)
     theta_nom = _theta_at(prob, {})
@@ -410,13 +435,24 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     control = nom_prob.param.unpack(jnp.asarray(th_c), nom_prob.base)
     fits = {}
     chosen = [r["effect"] for r in ranking[:top]]
+    by_name = {r["effect"]: r for r in ranking}
 
     def fit_combo(combo):
         # Each candidate (or pair) is fitted as its own circuit: control fit + the candidates,
         # started at their probe magnitudes (several have no gradient at the null).
         cp = _problem(control, list(combo))
         tr = _Fitter(cp, rec, train, sigmas, window)
-        th0 = _theta_at(cp, {n: LIBRARY[n].probe for n in combo})
+        # Start where the data put it: the best of the null, the probe and the score step's
+        # linearised estimate (projected on the bounds).
+        lo, hi = cp.param.bounds()
+        starts = [_theta_at(cp, {}), _theta_at(cp, {n: LIBRARY[n].probe for n in combo})]
+        est = _theta_at(cp, {})
+        for n in combo:
+            idx = cp.effect_slices[n]
+            est[idx] = np.clip(np.asarray(by_name[n]["estimate"]), lo[idx], hi[idx])
+        starts.append(est)
+        losses = [tr.loss(th, st_c, tuple(combo)) for th in starts]
+        th0 = starts[int(np.nanargmin(np.where(np.isfinite(losses), losses, np.nan)))]
         th, st, hist_c, it_c, _ = tr.run(th0, st_c, tuple(combo), candidate_steps, lambda s: None)
         L = tr.loss(th, st, tuple(combo))
         Lh = _Fitter(cp, rec, held, sigmas, window, window_states=False).loss(th, {}, tuple(combo)) if held else L_held_ctrl
@@ -463,7 +499,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         n = r["effect"]
         f = fits.get((n,))
         entry = {"effect": n, "accepted": bool(n in conclusion_effects), "rank": r["rank"],
-                 "score": r["score"], "z": r["z"], "df": r["df"]}
+                 "score": r["score"], "z": r["z"], "df": r["df"], "confounded": r["confounded"]}
         if f is not None:
             c_n = f["circuit"]
             eff = next(e for e in c_n.effects if e.name == n)
@@ -562,6 +598,9 @@ def _evidence(name, entry, r, mismatch, f) -> str:
     hits = [m for m in mismatch if any(tag in m["regime"] for tag in cls.regimes)]
     s = [f"Ranked {r['rank']} by its Gauss-Newton score ({r['score']:.1f}, {r['df']} parameter(s), "
          f"z = {r['z']:.1f} after the over-dispersion of the nominal fit)."]
+    if r.get("confounded"):
+        s.append("On these tests its signature is absorbed by re-fitting the nominal parameters (or it points "
+                 "the unphysical way), so the score gives it no credit.")
     if mismatch:
         s.append(f"{len(hits)} of the {len(mismatch)} located mismatch windows lie in the regimes this effect "
                  f"acts in ({', '.join(cls.regimes)})"

@@ -1,0 +1,55 @@
+"""Diagnosis on the real seal-friction recordings of Zillen, Vallery and Smit (TU Delft 2021,
+CC0): per seal, the thesis's pressure-independent Stribeck friction is fitted across all
+pressures at once (driven piston, F = F_p - F_f(v)), then ``kneeid.diagnose`` looks for what
+it leaves out among the candidates that act on a driven piston.
+
+    python experiments/zillen_diagnosis.py [../shared/real-data/zillen-seal-friction] [--out out/zillen_diagnosis]
+
+Prints, per seal, the ranking, the conclusion and the force MAE before/after (fitted and
+held-out pressures); writes each seal's report folder and ``summary.json``.
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from kneeid.diagnose import diagnose  # noqa: E402
+from kneeid.importers import import_zillen  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("folder", nargs="?", default=str(Path(__file__).resolve().parents[2] / "shared" / "real-data" / "zillen-seal-friction"))
+    ap.add_argument("--out", default="out/zillen_diagnosis")
+    ap.add_argument("--seals", nargs="*", default=["O-ring", "PK", "NAPN"])
+    ap.add_argument("--max-steps", type=int, default=20)
+    a = ap.parse_args()
+    folder = Path(a.folder)
+    if not folder.is_dir():
+        sys.exit(f"{folder}: not found")
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {}
+    for seal in a.seals:
+        rec = import_zillen(sorted(folder.glob(f"{seal}_*bar.csv")))
+        rep = diagnose(rec, out / seal, max_steps=a.max_steps, candidate_steps=8,
+                       log=lambda s, seal=seal: print(f"[{seal}] {s}", flush=True))
+        acc = [f for f in rep["findings"] if f["accepted"] and f["effect"] != "none"]
+        summary[seal] = {"conclusion": rep["conclusion"],
+                         "ranking": [(f["effect"], f.get("score")) for f in sorted(rep["findings"], key=lambda f: f["rank"])],
+                         "improvement": acc[0].get("improvement") if acc else None,
+                         "parameters": acc[0].get("parameters") if acc else None,
+                         "uncertainty": acc[0].get("uncertainty") if acc else None,
+                         "split": rep["split"], "seconds": rep["seconds"]}
+        print(f"[{seal}] conclusion {rep['conclusion']}; {summary[seal]['improvement']}", flush=True)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    print(f"wrote {out / 'summary.json'}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

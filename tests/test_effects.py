@@ -38,6 +38,20 @@ _NULL_TOL = {"frictional_lag": 200.0, "heat_transfer": 5.0, "presliding": 1.0}
 
 
 @pytest.mark.parametrize("conf", ["vessel", "cylinder_fixed", "cylinder_free", "cylinder_driven"])
+def test_all_candidates_together_reduce_to_the_nominal_model_at_their_null(circuit, conf):
+    """One circuit carrying the whole library at its null (as the diagnosis's ranking does)."""
+    inp = _inputs(conf)
+    ref = circuit.simulate(conf, inp).signals
+    sim = _with(circuit, *(make_effect(n) for n in LIBRARY)).simulate(conf, inp)
+    assert int(sim.result) == 0
+    for k in ref:
+        tol = 250.0 if k.startswith("p") else 1e-5 if k == "x" else 0.05  # the 0.2 ms lag floors
+        dev = float(np.max(np.abs(np.asarray(sim.signals[k]) - np.asarray(ref[k]))))
+        assert dev <= tol, (k, dev)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("conf", ["vessel", "cylinder_fixed", "cylinder_free", "cylinder_driven"])
 def test_every_candidate_reduces_to_the_nominal_model_at_its_null(circuit, conf):
     inp = _inputs(conf)
     ref = circuit.simulate(conf, inp).signals
@@ -50,6 +64,7 @@ def test_every_candidate_reduces_to_the_nominal_model_at_its_null(circuit, conf)
             assert dev <= max(tol, 1e-6), (name, k, dev)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("conf", ["vessel", "cylinder_free"])
 def test_every_applicable_candidate_changes_the_signals_at_its_probe(circuit, conf):
     inp = _inputs(conf)
@@ -111,10 +126,10 @@ def test_effect_parameters_are_trainable_leaves(circuit):
 
 @pytest.mark.parametrize("name,conf,signal", [
     ("valve_spool_dynamics", "vessel", "p_vessel"),
-    ("tube_dynamics", "vessel", "p_vessel"),
+    pytest.param("tube_dynamics", "vessel", "p_vessel", marks=pytest.mark.slow),
     ("pressure_dependent_friction", "cylinder_free", "x"),
-    ("frictional_lag", "cylinder_free", "x"),
-    ("heat_transfer", "cylinder_fixed", "p_A"),
+    pytest.param("frictional_lag", "cylinder_free", "x", marks=pytest.mark.slow),
+    pytest.param("heat_transfer", "cylinder_fixed", "p_A", marks=pytest.mark.slow),
 ])
 def test_gradient_of_a_candidate_parameter_matches_finite_differences(circuit, name, conf, signal):
     from kneeid import SolverSettings

@@ -872,7 +872,7 @@ class SparseLM:
                 rho = (f - fc) / max(predicted, 1e-300) if np.isfinite(fc) else -np.inf
                 if rho > 0:
                     theta, accepted = cand, True
-                    lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), 1e-12)
+                    lam = max(lam * max(1.0 / 3.0, 1.0 - (2.0 * min(rho, 10.0) - 1.0) ** 3), 1e-12)
                     nu = 2.0
                     break
                 lam *= nu

@@ -19,8 +19,8 @@ Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
    candidates are held at their null by a prior (one compiled circuit for all fits). A
    nominal control fit runs the same iterations without any candidate.
 5. **Acceptance** -- quasi-likelihood ratio tests at level ``alpha`` on the training
-   windows and on the held-out tests' windows (simulated from measured states, nothing
-   re-estimated): 2 (L_nominal - L_candidate) / phi >= chi2_k(1 - alpha), with the
+   windows and on the held-out tests' windows (every parameter fixed, only the windows'
+   initial states re-estimated): 2 (L_nominal - L_candidate) / phi >= chi2_k(1 - alpha), with the
    over-dispersion phi the nominal loss per residual (McCullagh and Nelder 1989, sec 9.2).
    Both must pass. When nothing passes the conclusion is ``none``.
 
@@ -212,8 +212,9 @@ def _theta_at(prob: _Problem, values: dict) -> np.ndarray:
 class _Fitter:
     """SparseLM runs on one set of windows with chosen candidates free and the rest pinned."""
 
-    def __init__(self, prob: _Problem, rec, ids, sigmas, window, window_states=True):
+    def __init__(self, prob: _Problem, rec, ids, sigmas, window, window_states=True, pin_globals=False):
         self.prob = prob
+        self.pin_globals = pin_globals
         self.batches = make_windows(rec, ids, window, residual_rate=50.0)
         self.sigmas = sigmas
         self.window_states = window_states
@@ -221,7 +222,7 @@ class _Fitter:
 
     def lm(self, free: tuple) -> SparseLM:
         if free not in self._lm:
-            pin = np.zeros(len(self.prob.names))
+            pin = np.full(len(self.prob.names), _PIN if self.pin_globals else 0.0)
             for name, idx in self.prob.effect_slices.items():
                 if name != "sensor_offsets" and name not in free:
                     pin[idx] = _PIN
@@ -242,6 +243,13 @@ class _Fitter:
 
     def n_residuals(self) -> int:
         return int(sum(b.mask.sum() * len(b.targets) for b in self.batches))
+
+    def heldout_loss(self, theta, free=(), steps: int = 4) -> float:
+        """Data loss on these (held-out) windows with every parameter fixed at ``theta`` and
+        only the window initial states re-estimated (a few LM iterations from the measured
+        states): prediction of tests the parameters never saw, judged like the fitted ones."""
+        th, st, _, _, _ = self.run(theta, {}, free, steps, lambda s: None)
+        return self.loss(theta, st, free)
 
     def run(self, theta, states, free, max_steps, log):
         lm = self.lm(free)
@@ -401,10 +409,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     prob = _problem(nominal, candidates)
     theta_nom = _theta_at(prob, {})
     fit_train = _Fitter(prob, rec, train, sigmas, window)
-    fit_held = _Fitter(prob, rec, held, sigmas, window, window_states=False) if held else None
-    nom_held = _Fitter(nom_prob, rec, held, sigmas, window, window_states=False) if held else None
+    nom_held = _Fitter(nom_prob, rec, held, sigmas, window, pin_globals=True) if held else None
     L_nom = nom_train.loss(th_n, states)
-    L_held_nom = nom_held.loss(th_n, {}) if nom_held else 0.0
+    L_held_nom = nom_held.heldout_loss(th_n) if nom_held else 0.0
 
     # 2. mismatch ---------------------------------------------------------------------
     log("step 2: locating the mismatch")
@@ -425,13 +432,13 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     # 4. modelling --------------------------------------------------------------------
     log("step 4: fitting the top candidates, warm-started from the nominal fit")
     n_train = fit_train.n_residuals()
-    n_held = fit_held.n_residuals() if fit_held else 0
+    n_held = nom_held.n_residuals() if nom_held else 0
     phi = max(2.0 * L_nom / max(n_train, 1), 1e-12)
     phi_h = max(2.0 * L_held_nom / max(n_held, 1), 1e-12) if n_held else 1.0
     log("  nominal control fit (no candidate) for the same iterations")
     th_c, st_c, _, _, _ = nom_train.run(th_n, states, (), candidate_steps, lambda s: None)
     L_ctrl = nom_train.loss(th_c, st_c)
-    L_held_ctrl = nom_held.loss(th_c, {}) if nom_held else 0.0
+    L_held_ctrl = nom_held.heldout_loss(th_c) if nom_held else 0.0
     control = nom_prob.param.unpack(jnp.asarray(th_c), nom_prob.base)
     fits = {}
     chosen = [r["effect"] for r in ranking[:top]]
@@ -455,7 +462,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         th0 = starts[int(np.nanargmin(np.where(np.isfinite(losses), losses, np.nan)))]
         th, st, hist_c, it_c, _ = tr.run(th0, st_c, tuple(combo), candidate_steps, lambda s: None)
         L = tr.loss(th, st, tuple(combo))
-        Lh = _Fitter(cp, rec, held, sigmas, window, window_states=False).loss(th, {}, tuple(combo)) if held else L_held_ctrl
+        Lh = (_Fitter(cp, rec, held, sigmas, window, pin_globals=True).heldout_loss(th, tuple(combo))
+              if held else L_held_ctrl)
         k = int(sum(len(cp.effect_slices[n]) for n in combo))
         lr = 2.0 * (L_ctrl - L) / phi
         lr_h = 2.0 * (L_held_ctrl - Lh) / phi_h
@@ -482,7 +490,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         lr2 = 2.0 * (single["loss"] - fits[pair]["loss"]) / phi
         lr2_h = 2.0 * (single["loss_held"] - fits[pair]["loss_held"]) / phi_h
         log(f"  second effect given the first: train LR {lr2:.1f}, held-out LR {lr2_h:.1f} (crit {crit2:.1f})")
-        if lr2 >= crit2 and (lr2_h >= crit2 or not fit_held):
+        if lr2 >= crit2 and (lr2_h >= crit2 or not held):
             conclusion_effects = list(pair)
 
     # 5. report -----------------------------------------------------------------------

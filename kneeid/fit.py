@@ -845,7 +845,10 @@ class SparseLM:
                 history.append(f)
                 log(f"  iteration    0  loss {f:.6g}")
             d = np.diag(A).copy()
-            damp_floor = 1e-9 * max(d.max(), 1e-300)
+            # Entries held by a pin prior do not set the damping floor of the others.
+            held = np.zeros(len(d), bool)
+            held[:self.P] = np.diag(self.Q) >= 1e10
+            damp_floor = 1e-9 * max(d[~held].max(initial=0.0), 1e-300)
             accepted, rho, fc = False, 0.0, f
             # Active set: box-bounded entries sitting on a bound with the descent direction
             # pointing out of the box are held for this iteration (projecting a step computed

@@ -310,46 +310,52 @@ def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candida
     # Nuisance parameters with no curvature (entries no window informs) are left out.
     d = np.diag(A)
     nuis = nuis[d[nuis] > 1e-12 * max(d.max(), 1e-300)]
-    # Jacobi-scaled, lightly damped solve (the nuisance block mixes areas, friction, offsets
-    # and window states whose curvatures span many decades).
-    dn = np.sqrt(np.diag(A)[nuis])
-    Ann = A[np.ix_(nuis, nuis)] / np.outer(dn, dn) + 1e-9 * np.eye(len(nuis))
-    rhs = np.column_stack([A[np.ix_(nuis, eff_idx)], g[nuis]]) / dn[:, None]
-    X = np.linalg.solve(Ann, rhs) / dn[:, None]
-    if not np.all(np.isfinite(X)) or not np.all(np.isfinite(A[np.ix_(eff_idx, eff_idx)])):
-        log("  score pass: non-finite curvature; candidates with non-finite blocks score 0")
-        X = np.nan_to_num(X)
     lower = prob.param.bounds()[0]
     n_res = fitter.n_residuals()
     phi = max(2.0 * f0 / n_res, 1e-12)
-    col = {int(i): j for j, i in enumerate(eff_idx)}
+
+    def gain(block):
+        """g_B^T A_BB^+ g_B / 1 and the step -A_BB^+ g_B, by a truncated eigendecomposition of
+        the Jacobi-scaled block (directions the data do not determine, relative curvature
+        below 1e-10, are left out consistently in every comparison)."""
+        dn = np.sqrt(np.maximum(np.diag(A)[block], 1e-300))
+        M = A[np.ix_(block, block)] / np.outer(dn, dn)
+        w, V = np.linalg.eigh(0.5 * (M + M.T))
+        ok = w > 1e-10 * max(w.max(), 1e-300)
+        gs = g[block] / dn
+        c = V[:, ok].T @ gs
+        step = -(V[:, ok] @ (c / w[ok])) / dn
+        return float(np.sum(c * c / w[ok])), step
+
+    base_gain, _ = gain(nuis)
     out = []
     for n in candidates:
         idx = prob.effect_slices[n]
-        cols = np.array([col[int(i)] for i in idx])
-        S = A[np.ix_(idx, idx)] - A[np.ix_(idx, nuis)] @ X[:, cols]
-        s = g[idx] - A[np.ix_(idx, nuis)] @ X[:, -1]
-        keep = np.diag(S) > 1e-12 * max(np.max(np.abs(np.diag(S))), 1e-300)
-        # Magnitudes whose null sits on their lower bound (>= 0) cannot take a negative step
-        # from it: such entries are held at the null (active set).
+        keep = np.ones(len(idx), bool)
         nonneg = lower[idx] == 0.0
-        step = np.zeros(len(idx))
+        stat = 0.0
+        step_e = np.zeros(len(idx))
+        # The score statistic s^T S^-1 s equals the Gauss-Newton gain with the candidate free
+        # minus the gain of the nominal parameters alone. Magnitudes whose null sits on their
+        # lower bound (>= 0) cannot step below it: such entries are held (active set).
         for _ in range(len(idx) + 1):
-            step = np.zeros(len(idx))
-            if keep.any():
-                step[keep] = -np.linalg.lstsq(S[np.ix_(keep, keep)], s[keep], rcond=1e-12)[0]
-            neg = keep & nonneg & (step < 0)
+            if not keep.any():
+                stat = 0.0
+                break
+            block = np.concatenate([nuis, idx[keep]])
+            gk, step = gain(block)
+            step_e = np.zeros(len(idx))
+            step_e[keep] = step[len(nuis):]
+            stat = max(gk - base_gain, 0.0)
+            neg = keep & nonneg & (step_e < 0)
             if not neg.any():
                 break
             keep &= ~neg
-        stat = max(float(-s[keep] @ step[keep]), 0.0) if keep.any() else 0.0  # s^T S^-1 s
         k = max(int(len(idx)), 1)
-        # The linearised estimate of the candidate's parameters (theta units, from its null):
-        # a start for its fit.
-        estimate = np.asarray(theta_nom)[idx] + step
+        estimate = np.asarray(theta_nom)[idx] + step_e
         out.append({"effect": n, "score": stat, "score_quasi": stat / phi, "df": k,
                     "p_value": _chi2_sf(stat / phi, k), "z": (stat / phi - k) / np.sqrt(2.0 * k),
-                    "confounded": bool(not keep.any()), "estimate": estimate.tolist()})
+                    "confounded": bool(stat <= 0.0), "estimate": estimate.tolist()})
     out.sort(key=lambda r: -r["z"])
     for rank, r in enumerate(out, 1):
         r["rank"] = rank

@@ -432,6 +432,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     # 3. ranking ----------------------------------------------------------------------
     log("step 3: ranking candidate physics by their Gauss-Newton score")
     ranking = score_candidates(prob, fit_train, theta_nom, states, candidates, log=log)
+    _release_compiled()
+    if out is not None:
+        _write_json(out / "ranking.json", {"ranking": [{k: v for k, v in r.items() if k != "estimate"} for r in ranking]})
     for r in ranking:
         log(f"  {r['rank']:2d}. {r['effect']:30s} score {r['score']:12.1f}  z {r['z']:10.1f}  (df {r['df']})")
 
@@ -449,6 +452,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     fits = {}
     chosen = [r["effect"] for r in ranking[:top]]
     by_name = {r["effect"]: r for r in ranking}
+    done = []
 
     def fit_combo(combo):
         # Each candidate (or pair) is fitted as its own circuit: control fit + the candidates,
@@ -480,6 +484,13 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                "accepted": bool(lr >= crit and (lr_h >= crit if held else True))}
         log(f"  {'+'.join(combo):40s} train LR {lr:10.1f}  held-out LR {lr_h:10.1f}  (chi2 crit {crit:.1f}, "
             f"k {k}) -> {'accepted' if res['accepted'] else 'rejected'}")
+        _release_compiled()
+        if out is not None:  # partial results of a long run are kept
+            done.append({k: res[k] for k in ("combo", "loss", "loss_held", "k", "lr_train", "lr_held", "critical",
+                                              "accepted")} | {"parameters": {
+                e.name: e.values() for e in res["circuit"].effects if e.name in combo}})
+            _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,
+                                                      "fits": done})
         return res
 
     for n in chosen:
@@ -556,6 +567,18 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         log(f"wrote {out / 'report.json'} ({time.time() - t_start:.0f} s)")
     log(f"conclusion: {conclusion}")
     return report
+
+
+def _release_compiled():
+    """Drop the compiled window functions and simulators of finished problems: every candidate
+    circuit compiles its own, and keeping them all exhausts the memory of a small machine."""
+    import jax
+
+    from . import fit as _fit
+
+    _fit._WINDOW_FNS.clear()
+    _fit._SIMULATORS.clear()
+    jax.clear_caches()
 
 
 def _summary(m: dict) -> dict:

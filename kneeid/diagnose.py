@@ -432,9 +432,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     # 3. ranking ----------------------------------------------------------------------
     log("step 3: ranking candidate physics by their Gauss-Newton score")
     ranking = score_candidates(prob, fit_train, theta_nom, states, candidates, log=log)
-    _release_compiled()
     if out is not None:
         _write_json(out / "ranking.json", {"ranking": [{k: v for k, v in r.items() if k != "estimate"} for r in ranking]})
+    _release_compiled()
     for r in ranking:
         log(f"  {r['rank']:2d}. {r['effect']:30s} score {r['score']:12.1f}  z {r['z']:10.1f}  (df {r['df']})")
 
@@ -572,10 +572,11 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
 def _release_compiled():
     """Drop the compiled window functions and simulators of finished problems: every candidate
     circuit compiles its own, and keeping them all exhausts the memory of a small machine."""
+    import sys
+
     import jax
 
-    from . import fit as _fit
-
+    _fit = sys.modules["kneeid.fit"]  # the module (``kneeid.fit`` the attribute is the function)
     _fit._WINDOW_FNS.clear()
     _fit._SIMULATORS.clear()
     jax.clear_caches()

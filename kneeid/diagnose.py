@@ -29,7 +29,6 @@ and figures beside it.
 """
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -754,4 +753,3 @@ def run_diagnose_cli(args):
 
 __all__ = ["diagnose", "diagnosis_split", "locate_mismatch", "regime", "score_candidates", "report_markdown",
            "NOMINAL_GROUPS"]
-_ = json

@@ -409,9 +409,12 @@ class SensorDelay(AbstractEffect):
 
     def observe(self, t, signals):
         out = dict(signals)
+        # Batches pad shorter tests by repeating their last time: nudged apart so the
+        # interpolation never sees repeated knots.
+        t_safe = t + 1e-9 * jnp.arange(t.shape[0])
         for k, name in enumerate(DELAY_SIGNALS):
             if name in out:
-                out[name] = jnp.interp(t - self.delay_s[k], t, out[name])
+                out[name] = jnp.interp(t - self.delay_s[k], t_safe, out[name])
         return out
 
 

@@ -150,3 +150,19 @@ def test_gradient_of_a_candidate_parameter_matches_finite_differences(circuit, n
     fd = float((loss(p0 + h) - loss(p0 - h)) / (2 * h))
     assert np.isfinite(g)
     assert g == pytest.approx(fd, rel=2e-3, abs=1e-12 * abs(fd) + 1e-14)
+
+
+def test_sensor_delay_has_finite_gradients_on_padded_times():
+    """Batched tests are padded by repeating their last sample time; the delay's derivative
+    must stay finite there."""
+    from kneeid.effects import SensorDelay
+
+    t = jnp.concatenate([jnp.arange(0.0, 0.1, 0.005), jnp.full(5, 0.095)])
+    y = jnp.concatenate([jnp.sin(30.0 * jnp.arange(0.0, 0.1, 0.005)), jnp.full(5, jnp.sin(30.0 * 0.095))])
+
+    def f(d):
+        e = SensorDelay(delay_s=jnp.array([0.0, d, 0.0, 0.0, 0.0]))
+        return jnp.sum(e.observe(t, {"p_A": y})["p_A"])
+
+    assert np.isfinite(float(jax.jacfwd(f)(0.003)))
+    assert np.isfinite(float(jax.grad(f)(0.0)))

@@ -10,8 +10,10 @@ Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
    labelled with its operating regime (:func:`regime`).
 3. **Ranking** -- one circuit carries every candidate. The Gauss-Newton score of each
    candidate is computed in a single pass: Jacobian at the candidates' probe magnitudes,
-   residuals of the nominal fit, and the Schur complement over the nominal parameters and
-   window states (what the nominal model can absorb by re-fitting is not credited):
+   residuals of the nominal fit, and the Schur complement over the low-dimensional nominal
+   parameters (friction, dead volumes, sensor offsets) and window states -- what re-fitting
+   them absorbs is not credited; the valve tables are held, since a free entry per visited
+   command absorbs any valve effect to first order:
    s^T S^-1 s, the score (Lagrange-multiplier) statistic, approximately chi-square with k
    degrees of freedom at the null.
 4. **Modelling** -- the top candidates are fitted alone (and the best two together), warm
@@ -279,7 +281,8 @@ def _chi2_quantile(p, k):
     return 0.5 * (lo + hi)
 
 
-def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candidates, log=print) -> list[dict]:
+def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candidates, log=print,
+                     hold_tables: bool = True) -> list[dict]:
     """Gauss-Newton (score) statistic of every candidate, from one Jacobian pass at the
     candidates' probe magnitudes and the residuals of the nominal fit (see the module doc)."""
     probe = {n: LIBRARY[n].probe for n in candidates}
@@ -306,6 +309,14 @@ def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candida
     g[loc] += lm.prior_w * np.asarray(full_0)[P:]
     eff_idx = np.concatenate([prob.effect_slices[n] for n in candidates])
     nuis = np.setdiff1d(np.arange(P + lm.L), eff_idx)
+    # The valve tables are held, not treated as nuisance: with a free entry at every visited
+    # command, a table absorbs to first order anything that acts through the command or the
+    # flow (a null offset is a shift of the visited entries), and the score would credit no
+    # valve effect. The candidate fits re-estimate them; the held-out tests then separate real
+    # physics from table slack.
+    if hold_tables:
+        tables = np.asarray([i for i, nm in enumerate(prob.names) if nm.startswith("valve.")], int)
+        nuis = np.setdiff1d(nuis, tables)
     # Nuisance parameters with no curvature (entries no window informs) are left out.
     d = np.diag(A)
     nuis = nuis[d[nuis] > 1e-12 * max(d.max(), 1e-300)]

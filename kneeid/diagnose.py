@@ -44,6 +44,7 @@ from .effects import LIBRARY, SensorOffsets, make_effect
 from .fit import (FIT_SETTINGS, Parametrisation, SparseLM, _sigmas, _write_json, make_windows, metrics,
                   noise_level, simulate_tests)
 from .recording import Recording
+from .signals import moving_average
 
 #: Nominal parameters re-estimated in every fit of the diagnosis (the thesis's identified
 #: quantities; u_neutral is held: freeing it is the valve_null_offset candidate).
@@ -97,8 +98,8 @@ def regime(test, sl: slice) -> str:
     if "x" in d and test.configuration in ("cylinder_free", "cylinder_driven"):
         x = d["x"][sl]
         if len(x) >= 5:
-            v = np.gradient(_smooth(x, 5), t)
-            a = np.gradient(_smooth(v, 5), t)
+            v = np.gradient(moving_average(x, 5), t)
+            a = np.gradient(moving_average(v, 5), t)
             vmax = np.max(np.abs(v))
             if vmax < 2e-3:
                 tags.append("rest")
@@ -117,13 +118,6 @@ def regime(test, sl: slice) -> str:
         if tg not in seen:
             seen.append(tg)
     return ", ".join(seen)
-
-
-def _smooth(y, n):
-    if len(y) < n:
-        return y
-    k = np.ones(n) / n
-    return np.convolve(np.pad(y, (n // 2, n - 1 - n // 2), mode="edge"), k, mode="valid")
 
 
 def locate_mismatch(rec: Recording, sims: dict, window_s: float = 0.25, threshold: float = 2.0,

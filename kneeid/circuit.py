@@ -247,6 +247,8 @@ class Circuit(eqx.Module):
         effects = [e for e, _ in pairs]
         u_raw = inputs.command(t)
         p_s = inputs.supply(t)
+        for e in effects:
+            p_s = e.supply_pressure(p_s)
         loads = LOADS[configuration]
         if aux is None:
             aux = self.prepare(inputs)

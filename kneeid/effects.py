@@ -7,6 +7,7 @@ trainable parameters (declared with kind and scale in ``parameters``, for
 (``Circuit.effects``) and calls their hooks at fixed points of its right-hand side:
 
 0. :meth:`~AbstractEffect.prepare` -- once per simulation, from the test's inputs;
+   :meth:`~AbstractEffect.supply_pressure` -- the supply pressure, from its measured signal;
 1. :meth:`~AbstractEffect.command` -- the command the valve's tables are read at;
 2. :meth:`~AbstractEffect.inlet_pressure` -- the valve's inlet pressure;
 3. :meth:`~AbstractEffect.port_pressure` -- the pressure the valve sees at a load's port;
@@ -78,6 +79,10 @@ class AbstractEffect(eqx.Module):
         """Anything computed once per simulation from the inputs (passed back as
         ``ctx["aux"][id(self)]``)."""
         return None
+
+    def supply_pressure(self, p_s):
+        """The supply pressure (Pa) given the measured supply signal ``p_s``."""
+        return p_s
 
     def inlet_pressure(self, p_in, ctx):
         return p_in
@@ -422,19 +427,27 @@ class SensorOffsets(AbstractEffect):
     """Constant offsets of the sensors (a nuisance of every model, not a vocabulary effect):
     the reported signal is y + o (Pa for pressures, m for x, N for F). Gauge transducers,
     LVDTs and load cells are zeroed by hand, so a recording carries a bias per channel that no
-    physics explains; without these a candidate that mimics a bias would be 'discovered'."""
+    physics explains; without these a candidate that mimics a bias would be 'discovered'.
+    The supply transducer is an input: the valve is fed from p_s,measured - o_p_supply (a
+    vessel charged to supply settles there, one discharged to atmosphere does not, which tells
+    the two offsets apart)."""
 
     o_p_vessel: Array = eqx.field(converter=jnp.asarray, default=0.0)
     o_p_A: Array = eqx.field(converter=jnp.asarray, default=0.0)
     o_p_B: Array = eqx.field(converter=jnp.asarray, default=0.0)
     o_x: Array = eqx.field(converter=jnp.asarray, default=0.0)
     o_F: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    o_p_supply: Array = eqx.field(converter=jnp.asarray, default=0.0)
     name: ClassVar[str] = "sensor_offsets"
     parameters: ClassVar[dict] = {"o_p_vessel": ("affine0", 1e3), "o_p_A": ("affine0", 1e3),
-                                  "o_p_B": ("affine0", 1e3), "o_x": ("affine0", 1e-4), "o_F": ("affine0", 1.0)}
-    null: ClassVar[dict] = {k: 0.0 for k in ("o_p_vessel", "o_p_A", "o_p_B", "o_x", "o_F")}
+                                  "o_p_B": ("affine0", 1e3), "o_x": ("affine0", 1e-4), "o_F": ("affine0", 1.0),
+                                  "o_p_supply": ("affine0", 1e3)}
+    null: ClassVar[dict] = {k: 0.0 for k in ("o_p_vessel", "o_p_A", "o_p_B", "o_x", "o_F", "o_p_supply")}
     probe: ClassVar[dict] = null
     configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free", "cylinder_driven")
+
+    def supply_pressure(self, p_s):
+        return p_s - self.o_p_supply
 
     def observe(self, t, signals):
         out = dict(signals)

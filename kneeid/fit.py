@@ -26,7 +26,6 @@ from .batch import inputs_from_test, measured, shard, stack
 from .circuit import SIGNALS, Circuit, SolverSettings, TestInputs
 from .gas import P_ATM, P_CR
 from .recording import Recording
-from .signals import moving_average
 from .valve import PATHS
 
 GROUPS = ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "valve.cd", "valve.u_neutral", "valve.cracking_pressure",
@@ -300,15 +299,34 @@ def _window_tests(test, window: float | None, min_motion: float):
     return out
 
 
+_N_VELOCITY = 11
+
+
+def _initial_velocity(t, x) -> tuple[float, float]:
+    """Velocity (m/s) at ``t[0]`` from the first 11 position samples: the derivative at the
+    first sample of their least-squares parabola (a line's slope is the velocity at the
+    middle of the samples, off by the acceleration times half their span -- 0.1 m/s after an
+    end-stop release at 200 Hz). Also returns the estimate's own uncertainty beyond noise: the
+    larger of that curvature correction and the disagreement with the parabola of the first 5
+    samples (a parabola does not follow an impact or a violent start)."""
+    m = min(len(t), _N_VELOCITY)
+    tt = np.asarray(t[:m], float) - float(t[0])
+    xx = np.asarray(x[:m], float)
+    if m < 6:
+        return (float((xx[-1] - xx[0]) / tt[-1]) if m > 1 and tt[-1] > 0 else 0.0), 0.0
+    v = float(np.polyfit(tt, xx, 2)[1])
+    v_line = float(np.polyfit(tt, xx, 1)[0])
+    v_short = float(np.polyfit(tt[:5], xx[:5], 2)[1])
+    return v, max(abs(v - v_line), abs(v - v_short))
+
+
 def _window_inputs(sub) -> TestInputs:
-    """Inputs of one window; a free-rod window also starts from the measured velocity (slope
-    of its first 11 samples)."""
+    """Inputs of one window; a free-rod window also starts from the measured velocity
+    (:func:`_initial_velocity`)."""
     inp = inputs_from_test(sub)
     if sub.configuration == "cylinder_free":
-        t, x = sub.data["t"], sub.data["x"]
-        m = min(len(t), 11)
         init = np.asarray(inp.initial).copy()
-        init[3] = float(np.polyfit(t[:m] - t[0], moving_average(x[:m], 3), 1)[0])
+        init[3] = _initial_velocity(sub.data["t"], sub.data["x"])[0]
         return eqx.tree_at(lambda i: i.initial, inp, jnp.asarray(init))
     return inp
 
@@ -620,13 +638,15 @@ def _state_index(name: str) -> int:
 
 def _state_prior_sd(conf: str, sigmas: dict, dt: float, k: float = 3.0) -> np.ndarray:
     """Prior standard deviations of the window-state corrections [p1, p2, x, v]: ``k`` times
-    the noise of the measured value (pressures, position) and of the velocity estimated as
-    the least-squares slope of 11 position samples spaced ``dt``."""
+    the noise of the measured value (pressures, position) and of the velocity estimated by
+    :func:`_initial_velocity` from 11 position samples spaced ``dt`` (the first sample's
+    derivative of their least-squares parabola; a window adds its curvature correction)."""
     p1 = sigmas.get("p_vessel", sigmas.get("p_A", 1e3))
     p2 = sigmas.get("p_B", p1)
     sx = sigmas.get("x", 1e-5)
-    n = 11
-    sv = sx * np.sqrt(12.0 / (n * (n * n - 1))) / dt
+    tt = np.arange(_N_VELOCITY) * dt
+    X = np.stack([np.ones_like(tt), tt, tt**2], axis=1)
+    sv = sx * np.sqrt(np.linalg.inv(X.T @ X)[1, 1])
     return k * np.array([p1, p2, sx, sv])
 
 
@@ -666,6 +686,29 @@ def _window_functions(param, conf, settings, names, P):
     return fns
 
 
+#: Huber threshold of the fits' loss, in noise standard deviations: residuals beyond it count
+#: linearly. A few samples per test are not modelled to within a sample interval whoever
+#: wrote the acquisition chain -- at an end-stop impact the velocity jumps within one sample,
+#: and a block-averaging (or filtering) recorder reports a position v dt / 8 from the sampled
+#: one, tens of sigma -- and a squared loss lets those few samples steer the fit.
+HUBER = 3.0
+
+
+def _huber_rho(r, c):
+    """Huber's loss of the normalised residuals (0.5 r^2 inside |r| <= c); 0.5 r^2 if c is None."""
+    r = np.asarray(r)
+    if c is None:
+        return 0.5 * r**2
+    a = np.abs(r)
+    return np.where(a <= c, 0.5 * r**2, c * a - 0.5 * c * c)
+
+
+def _huber_weight(r, c):
+    """IRLS weight psi(r) / r of Huber's loss."""
+    a = np.abs(np.asarray(r))
+    return np.where(a <= c, 1.0, c / np.maximum(a, 1e-300))
+
+
 class SparseLM:
     """Levenberg-Marquardt that exploits the block structure of the joint problem.
 
@@ -680,8 +723,9 @@ class SparseLM:
 
     def __init__(self, param: Parametrisation, base: Circuit, batches: list[WindowBatch], sigmas: dict,
                  settings: SolverSettings, window_states: bool = True, table_prior: bool = True,
-                 pin: np.ndarray | None = None):
+                 pin: np.ndarray | None = None, huber: float | None = HUBER):
         self.param, self.base, self.batches = param, base, batches
+        self.huber = huber
         self.sig = {k: jnp.asarray(v) for k, v in sigmas.items()}
         self.P = int(param.offsets[-1])
         self.lower, self.upper = param.bounds()
@@ -695,12 +739,15 @@ class SparseLM:
             rows = []
             dt = float(np.median(np.diff(np.asarray(b.inputs.t[0]))))
             sd = _state_prior_sd(b.configuration, sigmas, dt)
-            for wid in b.window_ids:
+            for w, wid in enumerate(b.window_ids):
                 if window_states:
                     start = self.P + len(self.local_names)
                     rows.append(np.arange(start, start + n_loc))
                     self.local_names += [f"window_state[{wid}].{k}" for k in ("p1", "p2", "x", "v")[:n_loc]]
-                    prior_sd += list(sd[:n_loc])
+                    sd_w = sd[:n_loc].copy()
+                    if n_loc == 4 and "x" in b.targets:
+                        sd_w[3] += _initial_velocity(np.asarray(b.inputs.t[w]), b.targets["x"][w])[1]
+                    prior_sd += list(sd_w)
                 else:
                     rows.append(np.full(n_loc, -1))
             locals_.append(rows)
@@ -785,7 +832,7 @@ class SparseLM:
             act = self.active[k]
             if np.any(act & ((codes != 0) | ~np.all(np.isfinite(r), axis=1))):
                 return np.inf
-            total += 0.5 * float(np.sum(r[act] ** 2))
+            total += float(np.sum(_huber_rho(r[act], self.huber)))
         return total
 
     def normal_equations(self, theta, prior: bool = True, residual_at=None):
@@ -818,7 +865,10 @@ class SparseLM:
             act = self.active[k]
             r = np.where(act[:, None], np.nan_to_num(r), 0.0)
             J = np.where(act[:, None, None], np.nan_to_num(J), 0.0)
-            total += 0.5 * float(np.sum(r**2))
+            total += float(np.sum(_huber_rho(r, self.huber)))
+            if self.huber is not None:  # IRLS: J^T W J and J^T W r with the Huber weights
+                sw = np.sqrt(_huber_weight(r, self.huber))
+                r, J = sw * r, sw[:, :, None] * J
             blocks = np.einsum("wni,wnj->wij", J, J)
             np.add.at(jtj, (idx[:, :, None], idx[:, None, :]), blocks)
             np.add.at(jtr, idx, np.einsum("wni,wn->wi", J, r))

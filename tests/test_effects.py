@@ -107,6 +107,17 @@ def test_sensor_offsets_shift_the_reported_signals(circuit):
     np.testing.assert_allclose(np.asarray(sim["F"]) - np.asarray(ref["F"]), 2.0, atol=1e-9)
 
 
+def test_supply_offset_moves_a_charged_vessel_not_a_discharged_one(circuit):
+    # The valve is fed from p_s,measured - o_p_supply: a vessel charged at 7 V settles at the
+    # supply pressure the offset corrects; after the 3 V discharge it heads for atmosphere.
+    inp = _inputs("vessel")
+    ref = np.asarray(circuit.simulate("vessel", inp).signals["p_vessel"])
+    sim = np.asarray(_with(circuit, SensorOffsets(o_p_supply=400.0)).simulate("vessel", inp).signals["p_vessel"])
+    shift = sim - ref
+    assert shift[99] == pytest.approx(-400.0, rel=0.02)        # t = 0.495 s: settled at supply
+    assert abs(shift[-1]) < 0.3 * abs(shift[99])               # discharging towards P_ATM
+
+
 def test_effect_parameters_are_trainable_leaves(circuit):
     c = _with(circuit, SensorOffsets(), make_effect("pressure_dependent_friction", {"kappa": 0.2}),
               make_effect("sensor_delay", {"delay_s": [0.0, 0.004, 0.0, 0.0, 0.0]}))

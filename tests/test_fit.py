@@ -1,6 +1,8 @@
 """Identification: parametrisation, recovery of perturbed parameters on virtual-rig data,
 checkpoint and resume."""
 
+import sys
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -35,6 +37,34 @@ def test_noise_level_estimate(rng):
     t = np.linspace(0, 1, 5000)
     y = 1e5 * np.sin(2 * np.pi * t) + 300.0 * rng.standard_normal(len(t))
     assert noise_level(y) == pytest.approx(300.0, rel=0.08)
+
+
+def test_initial_velocity_of_an_accelerating_window(rng):
+    # Position samples of a piston accelerating at 6 m/s^2 from 0.1 m/s, 200 Hz, 5 um noise:
+    # the parabola's first-sample derivative is unbiased where a line's slope is 0.15 m/s off.
+    fit = sys.modules["kneeid.fit"]
+    t = np.arange(11) * 0.005
+    x = 0.1 * t + 3.0 * t**2
+    v0, extra = fit._initial_velocity(t, x)
+    assert v0 == pytest.approx(0.1, abs=1e-9)
+    assert extra == pytest.approx(6.0 * 0.025, rel=1e-6)       # a times half the span
+    # A violent start (the velocity rises 0 -> 0.7 m/s in 15 ms, then falls): no parabola
+    # follows it, and the uncertainty says so.
+    jolt = np.cumsum(0.005 * np.array([0.0, 0.2, 0.5, 0.7, 0.75, 0.73, 0.66, 0.6, 0.55, 0.52, 0.5]))
+    assert fit._initial_velocity(t, jolt)[1] > 0.3
+    sd = fit._state_prior_sd("cylinder_free", {"x": 5e-6, "p_A": 100.0, "p_B": 100.0}, 0.005)[3] / 3.0
+    est = [fit._initial_velocity(t, x + 5e-6 * rng.standard_normal(11))[0] for _ in range(2000)]
+    assert np.std(est) == pytest.approx(sd, rel=0.1)          # the prior's noise term is the estimate's
+
+
+def test_huber_loss_and_weights():
+    fit = sys.modules["kneeid.fit"]
+    r = np.array([0.0, 1.0, -3.0, 6.0, -30.0])
+    np.testing.assert_allclose(fit._huber_rho(r, 3.0), [0.0, 0.5, 4.5, 13.5, 85.5])
+    np.testing.assert_allclose(fit._huber_weight(r, 3.0), [1.0, 1.0, 1.0, 0.5, 0.1])
+    np.testing.assert_allclose(fit._huber_rho(r, None), 0.5 * r**2)
+    # IRLS: the weighted gradient w r is Huber's psi(r) = clip(r, -c, c).
+    np.testing.assert_allclose(fit._huber_weight(r, 3.0) * r, np.clip(r, -3.0, 3.0))
 
 
 def _vessel_protocols():

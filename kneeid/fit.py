@@ -716,7 +716,9 @@ class SparseLM:
     global leaves of its configuration, :meth:`Parametrisation.relevant`); its Jacobian block
     is computed by forward-mode autodiff through diffrax over that subset only (``vmap`` over
     the windows of a batch) and scattered into the full normal equations J^T J, J^T r (plus
-    the window-state and table-smoothness priors). The step solves (J^T J + lambda (diag J^T J
+    the window-state and table-smoothness priors). The data loss is Huber's (threshold
+    :data:`HUBER` noise standard deviations, by iteratively reweighted least squares: J^T W J,
+    J^T W r with W = psi(r) / r). The step solves (J^T J + lambda (diag J^T J
     + 1e-9 max diag)) delta = -J^T r over the free entries (box-bounded entries on a bound whose
     descent points outward are held), is projected onto the box, and is accepted when the loss
     decreases; lambda follows Nielsen's gain-ratio rule."""

@@ -482,16 +482,21 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         lr = 2.0 * (L_ctrl - L) / phi
         lr_h = 2.0 * (L_held_ctrl - Lh) / phi_h
         crit = _chi2_quantile(1.0 - alpha, k)
+        c_fit = cp.param.unpack(jnp.asarray(th), cp.base)
+        # A magnitude below what the data resolve (e.g. a delay of a hundredth of a sample) is
+        # not a finding, whatever it does to the loss.
+        resolved = all(e.resolved() for e in c_fit.effects if e.name in combo)
         res = {"combo": list(combo), "theta": th, "states": st, "loss": L, "loss_held": Lh, "k": k,
                "lr_train": lr, "lr_held": lr_h, "critical": crit, "problem": cp, "fitter": tr,
-               "circuit": cp.param.unpack(jnp.asarray(th), cp.base),
-               "accepted": bool(lr >= crit and (lr_h >= crit if held else True))}
+               "circuit": c_fit, "resolved": resolved,
+               "accepted": bool(lr >= crit and (lr_h >= crit if held else True) and resolved)}
         log(f"  {'+'.join(combo):40s} train LR {lr:10.1f}  held-out LR {lr_h:10.1f}  (chi2 crit {crit:.1f}, "
-            f"k {k}) -> {'accepted' if res['accepted'] else 'rejected'}")
+            f"k {k}){'' if resolved else ', magnitude below resolution'} -> "
+            f"{'accepted' if res['accepted'] else 'rejected'}")
         _release_compiled()
         if out is not None:  # partial results of a long run are kept
             done.append({k: res[k] for k in ("combo", "loss", "loss_held", "k", "lr_train", "lr_held", "critical",
-                                              "accepted")} | {"parameters": {
+                                              "resolved", "accepted")} | {"parameters": {
                 e.name: e.values() for e in res["circuit"].effects if e.name in combo}})
             _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,
                                                       "fits": done})
@@ -652,7 +657,9 @@ def _evidence(name, entry, r, mismatch, f) -> str:
         imp = entry.get("improvement", {})
         s.append(f"Fitted with the nominal parameters re-estimated: the likelihood-ratio statistic is "
                  f"{f['lr_train']:.1f} on the fitted tests and {f['lr_held']:.1f} on the held-out tests against a "
-                 f"critical {f['critical']:.1f}, so the effect is {'accepted' if f['accepted'] else 'not supported'}.")
+                 f"critical {f['critical']:.1f}"
+                 + ("" if f.get("resolved", True) else ", but its fitted magnitude is below what the data resolve")
+                 + f", so the effect is {'accepted' if f['accepted'] else 'not supported'}.")
         if imp:
             unit = SIGNAL_UNITS.get(imp["signal"], "")
             s.append(f"{imp['signal']} MAE {imp['mae_before']:.4g} -> {imp['mae_after']:.4g} {unit} on the fitted "

@@ -66,6 +66,12 @@ class AbstractEffect(eqx.Module):
     def n_states(self, configuration: str) -> int:
         return 0
 
+    def resolved(self) -> bool:
+        """Whether the fitted magnitude is one the data can resolve at all (a time constant or
+        delay of at least ``_TAU_FLOOR``); an effect below it is not reported as found however
+        much it lowers the loss -- a 0.05 ms delay of 200 Hz data fits noise at impacts."""
+        return True
+
     def initial_state(self, configuration: str, ctx: dict) -> Array:
         return jnp.zeros((self.n_states(configuration),))
 
@@ -147,6 +153,9 @@ class FrictionalLag(AbstractEffect):
     probe: ClassVar[dict] = {"tau_s": 0.01}
     configurations: ClassVar[tuple] = ("cylinder_free", "cylinder_driven")
     regimes: ClassVar[tuple] = ("acceleration", "deceleration", "velocity reversal")
+
+    def resolved(self) -> bool:
+        return bool(float(self.tau_s) >= _TAU_FLOOR)
 
     def n_states(self, configuration):
         return 1 if configuration in self.configurations else 0
@@ -252,6 +261,9 @@ class ValveSpoolDynamics(AbstractEffect):
     probe: ClassVar[dict] = {"tau_s": 0.005}
     configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
     regimes: ClassVar[tuple] = ("command step",)
+
+    def resolved(self) -> bool:
+        return bool(float(self.tau_s) >= _TAU_FLOOR)
 
     def _tau(self):
         # Far below the 1e-16 s by which the solver steps past each jump time.
@@ -411,6 +423,9 @@ class SensorDelay(AbstractEffect):
     probe: ClassVar[dict] = {"delay_s": [0.002] * len(DELAY_SIGNALS)}
     configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free", "cylinder_driven")
     regimes: ClassVar[tuple] = ("command step", "fast change")
+
+    def resolved(self) -> bool:
+        return bool(float(jnp.max(self.delay_s)) >= _TAU_FLOOR)
 
     def observe(self, t, signals):
         out = dict(signals)

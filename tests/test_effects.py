@@ -177,3 +177,13 @@ def test_sensor_delay_has_finite_gradients_on_padded_times():
 
     assert np.isfinite(float(jax.jacfwd(f)(0.003)))
     assert np.isfinite(float(jax.grad(f)(0.0)))
+
+
+def test_time_constants_below_the_floor_are_not_resolved():
+    # The diagnosis does not report a lag or delay below _TAU_FLOOR (0.2 ms) as found.
+    assert not make_effect("sensor_delay", {"delay_s": [5e-6, 1.8e-5, 0.0, 6.8e-5, 9e-6]}).resolved()
+    assert make_effect("sensor_delay", {"delay_s": [0.0, 0.004, 0.0, 0.0, 0.0]}).resolved()
+    assert not make_effect("frictional_lag", {"tau_s": 1e-4}).resolved()
+    assert make_effect("frictional_lag", {"tau_s": 0.02}).resolved()
+    assert not make_effect("valve_spool_dynamics", {"tau_s": 0.0}).resolved()
+    assert make_effect("valve_null_offset", {"offset_V": 1e-4}).resolved()  # no floor on a command offset

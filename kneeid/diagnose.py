@@ -275,6 +275,63 @@ def _chi2_quantile(p, k):
     return 0.5 * (lo + hi)
 
 
+def _schur_scores(A, g, nuis, blocks, nonneg, rcond: float = 1e-10):
+    """Score statistics s^T S^+ s of candidate blocks against a nuisance set, from the
+    Gauss-Newton matrix ``A`` and gradient ``g`` of the loss at the null: s = g_e - A_en
+    A_nn^+ g_n and S = A_ee - A_en A_nn^+ A_ne (the Schur complement: what re-fitting the
+    nuisance absorbs is not credited). A_nn^+ is one truncated eigendecomposition of the
+    Jacobi-scaled nuisance block (relative eigenvalues below ``rcond`` left out), shared by
+    every candidate, so no two large gains are subtracted. For a linear least-squares problem
+    the statistic is twice the loss decrease from adding the block (with the nuisance
+    re-fitted) to first order. ``nonneg`` (bool per parameter): entries whose null is their
+    lower bound; one whose step would go below it is held (active set). Returns per block
+    (stat, step, confounded): the Gauss-Newton step of the block, and whether the nuisance
+    spans it (relative Schur curvature below 1e-8)."""
+    A = np.asarray(A, float)
+    g = np.asarray(g, float)
+    nuis = np.asarray(nuis, int)
+    dn = np.sqrt(np.maximum(np.diag(A)[nuis], 1e-300))
+    w, V = np.linalg.eigh(0.5 * (A[np.ix_(nuis, nuis)] + A[np.ix_(nuis, nuis)].T) / np.outer(dn, dn))
+    ok = w > rcond * max(w.max(initial=0.0), 1e-300)
+    V, w = V[:, ok], w[ok]
+
+    def nn_solve(B):
+        Bs = B / dn[:, None]
+        return (V @ ((V.T @ Bs) / w[:, None])) / dn[:, None]
+
+    y = nn_solve(g[nuis][:, None])[:, 0]
+    out = []
+    for idx in blocks:
+        idx = np.asarray(idx, int)
+        X = nn_solve(A[np.ix_(nuis, idx)])
+        s_full = g[idx] - A[np.ix_(idx, nuis)] @ y
+        S_full = A[np.ix_(idx, idx)] - A[np.ix_(idx, nuis)] @ X
+        S_full = 0.5 * (S_full + S_full.T)
+        rel = np.diag(S_full) / np.maximum(np.diag(A)[idx], 1e-300)
+        keep = rel > 1e-8
+        confounded = not keep.any()
+        stat, step = 0.0, np.zeros(len(idx))
+        nn = np.asarray(nonneg, bool)[idx] if np.ndim(nonneg) else np.zeros(len(idx), bool)
+        for _ in range(len(idx) + 1):
+            if not keep.any():
+                stat, step = 0.0, np.zeros(len(idx))
+                break
+            k = np.flatnonzero(keep)
+            d = np.sqrt(np.maximum(np.diag(S_full)[k], 1e-300))
+            ws, Vs = np.linalg.eigh(S_full[np.ix_(k, k)] / np.outer(d, d))
+            oks = ws > rcond * max(ws.max(initial=0.0), 1e-300)
+            c = Vs[:, oks].T @ (s_full[k] / d)
+            stat = float(np.sum(c * c / ws[oks]))
+            step = np.zeros(len(idx))
+            step[k] = -(Vs[:, oks] @ (c / ws[oks])) / d
+            neg = keep & nn & (step < 0)
+            if not neg.any():
+                break
+            keep &= ~neg
+        out.append((stat, step, bool(confounded)))
+    return out
+
+
 def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candidates, log=print,
                      hold_tables: bool = True) -> list[dict]:
     """Gauss-Newton (score) statistic of every candidate, from one Jacobian pass at the
@@ -318,48 +375,15 @@ def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candida
     n_res = fitter.n_residuals()
     phi = max(2.0 * f0 / n_res, 1e-12)
 
-    def gain(block):
-        """g_B^T A_BB^+ g_B / 1 and the step -A_BB^+ g_B, by a truncated eigendecomposition of
-        the Jacobi-scaled block (directions the data do not determine, relative curvature
-        below 1e-10, are left out consistently in every comparison)."""
-        dn = np.sqrt(np.maximum(np.diag(A)[block], 1e-300))
-        M = A[np.ix_(block, block)] / np.outer(dn, dn)
-        w, V = np.linalg.eigh(0.5 * (M + M.T))
-        ok = w > 1e-10 * max(w.max(), 1e-300)
-        gs = g[block] / dn
-        c = V[:, ok].T @ gs
-        step = -(V[:, ok] @ (c / w[ok])) / dn
-        return float(np.sum(c * c / w[ok])), step
-
-    base_gain, _ = gain(nuis)
+    scores = _schur_scores(A, g, nuis, [prob.effect_slices[n] for n in candidates], lower == 0.0)
     out = []
-    for n in candidates:
+    for n, (stat, step_e, confounded) in zip(candidates, scores):
         idx = prob.effect_slices[n]
-        keep = np.ones(len(idx), bool)
-        nonneg = lower[idx] == 0.0
-        stat = 0.0
-        step_e = np.zeros(len(idx))
-        # The score statistic s^T S^-1 s equals the Gauss-Newton gain with the candidate free
-        # minus the gain of the nominal parameters alone. Magnitudes whose null sits on their
-        # lower bound (>= 0) cannot step below it: such entries are held (active set).
-        for _ in range(len(idx) + 1):
-            if not keep.any():
-                stat = 0.0
-                break
-            block = np.concatenate([nuis, idx[keep]])
-            gk, step = gain(block)
-            step_e = np.zeros(len(idx))
-            step_e[keep] = step[len(nuis):]
-            stat = max(gk - base_gain, 0.0)
-            neg = keep & nonneg & (step_e < 0)
-            if not neg.any():
-                break
-            keep &= ~neg
         k = max(int(len(idx)), 1)
         estimate = np.asarray(theta_nom)[idx] + step_e
         out.append({"effect": n, "score": stat, "score_quasi": stat / phi, "df": k,
                     "p_value": _chi2_sf(stat / phi, k), "z": (stat / phi - k) / np.sqrt(2.0 * k),
-                    "confounded": bool(stat <= 0.0), "estimate": estimate.tolist()})
+                    "confounded": confounded, "estimate": estimate.tolist()})
     out.sort(key=lambda r: -r["z"])
     for rank, r in enumerate(out, 1):
         r["rank"] = rank

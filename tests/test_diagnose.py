@@ -84,3 +84,34 @@ def test_a_concealed_valve_null_offset_is_found_modelled_and_accepted(tmp_path):
     doc = json.loads((tmp_path / "report.json").read_text())
     assert doc["format"] == "kneeid-diagnosis" and doc["format_version"] == 1
     assert (tmp_path / "ranking.png").exists() and (tmp_path / "report.md").exists()
+
+
+def test_schur_score_is_the_loss_decrease_of_a_linear_problem(rng):
+    # Linear least squares, r = J theta - y: at the nuisance optimum with the candidates at 0,
+    # the score of a block equals RSS(nuisance) - RSS(nuisance + block), exactly.
+    from kneeid.diagnose import _schur_scores
+
+    n = 400
+    N = rng.standard_normal((n, 6))
+    N[:, 5] = N[:, 4] + 1e-3 * rng.standard_normal(n)          # an ill-conditioned nuisance pair
+    E1 = rng.standard_normal((n, 1)) + 0.5 * N[:, :1]          # partly confounded with the nuisance
+    E2 = rng.standard_normal((n, 2))
+    E3 = N[:, 1:3] @ np.array([[1.0], [-2.0]])                  # inside the nuisance span
+    y = N @ rng.standard_normal(6) + 0.3 * E1[:, 0] + 0.1 * rng.standard_normal(n)
+    J = np.hstack([N, E1, E2, E3])
+    a = np.linalg.lstsq(N, y, rcond=None)[0]
+    theta = np.concatenate([a, np.zeros(4)])
+    r = J @ theta - y
+    A, g = J.T @ J, J.T @ r
+    nuis = np.arange(6)
+    blocks = [np.array([6]), np.array([7, 8]), np.array([9])]
+    rss = lambda X: float(np.sum((X @ np.linalg.lstsq(X, y, rcond=None)[0] - y) ** 2))
+    got = _schur_scores(A, g, nuis, blocks, np.zeros(10, bool))
+    for (stat, step, conf), cols in zip(got[:2], [E1, E2]):
+        assert stat == pytest.approx(rss(N) - rss(np.hstack([N, cols])), rel=1e-6)
+        assert not conf
+    assert got[0][1][0] == pytest.approx(np.linalg.lstsq(np.hstack([N, E1]), y, rcond=None)[0][-1], rel=1e-6)
+    assert got[2][0] == 0.0 and got[2][2]                      # spanned by the nuisance: no credit
+    # A magnitude >= 0 whose data want it negative scores 0 (active set).
+    neg = _schur_scores(A, -g, nuis, blocks[:1], np.ones(10, bool))[0]
+    assert neg[0] == 0.0

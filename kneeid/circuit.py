@@ -111,6 +111,9 @@ class SolverSettings(eqx.Module):
     dt0: float = eqx.field(static=True, default=1e-5)
     max_steps: int = eqx.field(static=True, default=100_000)
     adjoint: str = eqx.field(static=True, default="recursive")
+    #: Tolerances of the forward sensitivities (:func:`simulate_sensitivities`) as a multiple
+    #: of the state's.
+    sensitivity_tolerance: float = eqx.field(static=True, default=1e3)
 
     def make_adjoint(self):
         """"recursive" (reverse mode, checkpointed) or "forward" (forward-mode Jacobians)."""
@@ -183,7 +186,7 @@ class Circuit(eqx.Module):
 
     def prepare(self, inputs: TestInputs) -> dict:
         """What the effects compute once per simulation (``AbstractEffect.prepare``)."""
-        return {id(e): e.prepare(inputs) for e in self.effects}
+        return {e.name: e.prepare(inputs) for e in self.effects}
 
     def friction_force(self, v, z, x, p_a, p_b, z_effects=(), effects=None) -> Array:
         """Friction force (N) of Eq 4.8 with the friction hooks of ``effects`` (default: those
@@ -339,14 +342,17 @@ class Circuit(eqx.Module):
             return self.rates(configuration, t, y * scale, inputs, aux) / scale
 
         y0 = self.initial_state(configuration, inputs) / scale
-        controller = diffrax.PIDController(rtol=settings.rtol, atol=settings.atol,
-                                           jump_ts=inputs.t_hold[1:] + inputs.delay)
         sol = diffrax.diffeqsolve(
             diffrax.ODETerm(field), settings.make_solver(), t0=inputs.t[0], t1=inputs.t[-1],
             dt0=settings.dt0, y0=y0, saveat=diffrax.SaveAt(ts=inputs.t),
-            stepsize_controller=controller, max_steps=settings.max_steps, throw=False,
+            stepsize_controller=_controller(settings, inputs), max_steps=settings.max_steps, throw=False,
             adjoint=settings.make_adjoint())
-        ys = sol.ys * scale
+        return Simulation(self.signals(configuration, inputs, sol.ys * scale), sol.result._value,
+                          sol.stats["num_accepted_steps"])
+
+    def signals(self, configuration: str, inputs: TestInputs, ys: Array) -> dict:
+        """The recorded signals of a state trajectory ``ys`` (SI, one row per sample), as the
+        effects' sensors report them."""
         if configuration == "vessel":
             signals = {"p_vessel": ys[:, 0]}
         elif configuration == "cylinder_fixed":
@@ -356,7 +362,7 @@ class Circuit(eqx.Module):
             signals = {"p_A": ys[:, 0], "p_B": ys[:, 1], "x": ys[:, 2], "v": ys[:, 3]}
         for e in self.effects:
             signals = e.observe(inputs.t, signals)
-        return Simulation(signals, sol.result._value, sol.stats["num_accepted_steps"])
+        return signals
 
     def _driven(self, inputs: TestInputs) -> Simulation:
         """Externally driven piston: rod force F = F_p - F_f(v) - m a (Eq 4.2-4.3), with v and a
@@ -411,6 +417,81 @@ class Circuit(eqx.Module):
         for e in self.effects:
             signals = e.observe(inputs.t, signals)
         return Simulation(signals, result, steps)
+
+
+def _controller(settings: SolverSettings, inputs: TestInputs, norm=None) -> diffrax.PIDController:
+    """Step-size control with the hold steps of the command as jump times."""
+    kw = {} if norm is None else {"norm": norm}
+    return diffrax.PIDController(rtol=settings.rtol, atol=settings.atol, jump_ts=inputs.t_hold[1:] + inputs.delay, **kw)
+
+
+def simulate_sensitivities(build, s: Array, configuration: str,
+                           settings: SolverSettings = SolverSettings()) -> tuple[Simulation, dict]:
+    """Simulate the circuit and inputs ``build(s)`` returns, with the Jacobian of its signals
+    with respect to the parameter vector ``s``: (simulation, dict signal -> (samples, len(s))).
+
+    The Jacobian comes from the forward sensitivity equations dS/dt = f_y S + f_s (S = dy/ds),
+    integrated with the state under one error control ("full error control", as in CVODES;
+    Hindmarsh et al., ACM TOMS 31 (2005) 363). Differentiating through the explicit solver
+    instead gives the exact derivative of the discrete solution, whose step sizes were chosen
+    for the state alone: where a stiff mode (a presliding bristle, an end stop, a fast lag)
+    holds the step at the solver's stability limit, the state's error stays bounded but its
+    tangent grows by a factor per step -- 1e148 over one second of a free-rod test. Here the
+    sensitivities' tolerances are ``settings.sensitivity_tolerance`` times the state's (they
+    are only needed to a few digits), and a step is accepted only if both meet theirs.
+
+    The configurations without an ODE of their own (``cylinder_driven``) are differentiated
+    through :meth:`Circuit.simulate` by ``jax.jacfwd``."""
+    if configuration == "cylinder_driven":
+        sim_of = lambda ss: build(ss)[0].simulate(configuration, build(ss)[1], settings)
+        sim = sim_of(s)
+        jac = jax.jacfwd(lambda ss: sim_of(ss).signals)(s)
+        return sim, jac
+    circuit, inputs = build(s)
+    scale = jax.lax.stop_gradient(circuit._scale(configuration))
+    basis = jnp.eye(s.shape[0], dtype=s.dtype)
+
+    def prep(ss):
+        c, i = build(ss)
+        return c.prepare(i)
+
+    def rates(t, y, ss, aux):
+        c, i = build(ss)
+        return c.rates(configuration, t, y * scale, i, aux) / scale
+
+    def initial(ss):
+        c, i = build(ss)
+        return c.initial_state(configuration, i) / scale
+
+    aux, lin_aux = jax.linearize(prep, s)
+    d_aux = jax.vmap(lin_aux)(basis)
+    y0, lin_y0 = jax.linearize(initial, s)
+    S0 = jax.vmap(lin_y0)(basis)  # (len(s), n_states): row k is dy0/ds_k
+
+    def field(t, Y, args):
+        y, S = Y
+        f, lin = jax.linearize(lambda yy, ss, aa: rates(t, yy, ss, aa), y, s, aux)
+        return f, jax.vmap(lin)(S, basis, d_aux)
+
+    k = 1.0 / settings.sensitivity_tolerance
+
+    def norm(err):
+        e_y, e_S = err
+        return jnp.maximum(jnp.sqrt(jnp.mean(e_y**2)), k * jnp.max(jnp.sqrt(jnp.mean(e_S**2, axis=1))))
+
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(field), settings.make_solver(), t0=inputs.t[0], t1=inputs.t[-1],
+        dt0=settings.dt0, y0=(y0, S0), saveat=diffrax.SaveAt(ts=inputs.t),
+        stepsize_controller=_controller(settings, inputs, norm), max_steps=settings.max_steps, throw=False)
+    ys, Ss = sol.ys  # (T, n), (T, len(s), n)
+
+    def post(yy, ss):
+        c, i = build(ss)
+        return c.signals(configuration, i, yy * scale)
+
+    signals, lin_post = jax.linearize(post, ys, s)
+    jac = jax.vmap(lin_post, in_axes=(1, 0), out_axes=-1)(Ss, basis)
+    return Simulation(signals, sol.result._value, sol.stats["num_accepted_steps"]), jac
 
 
 def thesis_circuit(flow_function: str = "extended", discharge: str = "constant") -> Circuit:

@@ -173,6 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--no-plots", action="store_true")
     f.add_argument("--no-friction-map", action="store_true",
                    help="do not start the friction from the quasi-static friction map (section 4.3.3)")
+    f.add_argument("--no-sensor-offsets", action="store_true",
+                   help="do not fit a constant offset per sensor (kneeid.effects.SensorOffsets)")
     f.set_defaults(func=cmd_fit)
     c = sub.add_parser("compare-flow", help="identify and compare orifice flow models on the vessel tests")
     c.add_argument("file")

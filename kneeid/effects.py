@@ -66,11 +66,17 @@ class AbstractEffect(eqx.Module):
     def n_states(self, configuration: str) -> int:
         return 0
 
+    #: Field holding the effect's time constant or delay(s) (s), if it has one.
+    time_field: ClassVar[str | None] = None
+
     def resolved(self) -> bool:
         """Whether the fitted magnitude is one the data can resolve at all (a time constant or
-        delay of at least ``_TAU_FLOOR``); an effect below it is not reported as found however
-        much it lowers the loss -- a 0.05 ms delay of 200 Hz data fits noise at impacts."""
-        return True
+        delay, :attr:`time_field`, of at least ``_TAU_FLOOR``); an effect below it is not
+        reported as found however much it lowers the loss -- a 0.05 ms delay of 200 Hz data
+        fits noise at impacts."""
+        if self.time_field is None:
+            return True
+        return bool(float(jnp.max(getattr(self, self.time_field))) >= _TAU_FLOOR)
 
     def initial_state(self, configuration: str, ctx: dict) -> Array:
         return jnp.zeros((self.n_states(configuration),))
@@ -83,7 +89,7 @@ class AbstractEffect(eqx.Module):
 
     def prepare(self, inputs):
         """Anything computed once per simulation from the inputs (passed back as
-        ``ctx["aux"][id(self)]``)."""
+        ``ctx["aux"][self.name]``)."""
         return None
 
     def supply_pressure(self, p_s):
@@ -154,8 +160,7 @@ class FrictionalLag(AbstractEffect):
     configurations: ClassVar[tuple] = ("cylinder_free", "cylinder_driven")
     regimes: ClassVar[tuple] = ("acceleration", "deceleration", "velocity reversal")
 
-    def resolved(self) -> bool:
-        return bool(float(self.tau_s) >= _TAU_FLOOR)
+    time_field: ClassVar[str] = "tau_s"
 
     def n_states(self, configuration):
         return 1 if configuration in self.configurations else 0
@@ -262,8 +267,7 @@ class ValveSpoolDynamics(AbstractEffect):
     configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
     regimes: ClassVar[tuple] = ("command step",)
 
-    def resolved(self) -> bool:
-        return bool(float(self.tau_s) >= _TAU_FLOOR)
+    time_field: ClassVar[str] = "tau_s"
 
     def _tau(self):
         # Far below the 1e-16 s by which the solver steps past each jump time.
@@ -284,7 +288,7 @@ class ValveSpoolDynamics(AbstractEffect):
         return jnp.concatenate([uh[:1], rest])
 
     def command(self, u, z, ctx):
-        inputs, s = ctx["inputs"], ctx["aux"][id(self)]
+        inputs, s = ctx["inputs"], ctx["aux"][self.name]
         k = jnp.clip(jnp.searchsorted(inputs.t_hold, ctx["t"] - inputs.delay, side="right") - 1,
                      0, inputs.u_hold.shape[0] - 1)
         dt = jnp.maximum(ctx["t"] - inputs.delay - inputs.t_hold[k], 0.0)
@@ -424,8 +428,7 @@ class SensorDelay(AbstractEffect):
     configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free", "cylinder_driven")
     regimes: ClassVar[tuple] = ("command step", "fast change")
 
-    def resolved(self) -> bool:
-        return bool(float(jnp.max(self.delay_s)) >= _TAU_FLOOR)
+    time_field: ClassVar[str] = "delay_s"
 
     def observe(self, t, signals):
         out = dict(signals)

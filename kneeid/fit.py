@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .batch import inputs_from_test, measured, shard, stack
-from .circuit import SIGNALS, Circuit, SolverSettings, TestInputs
+from .circuit import SIGNALS, Circuit, SolverSettings, TestInputs, simulate_sensitivities
 from .gas import P_ATM, P_CR
 from .recording import Recording
 from .valve import PATHS
@@ -659,9 +659,11 @@ def _window_functions(param, conf, settings, names, P):
     the noise levels are arguments, so later stages and models reuse the compiled code.
 
     A window's initial state is the measured one plus its own re-estimated correction
-    theta_ext[local] (multiple shooting with free window states)."""
+    theta_ext[local] (multiple shooting with free window states). The Jacobian block comes
+    from the forward sensitivity equations under full error control
+    (:func:`kneeid.circuit.simulate_sensitivities`), not from differentiating the solver."""
     key = (param.signature(), conf, settings.solver, settings.rtol, settings.atol, settings.dt0,
-           settings.max_steps, settings.adjoint, tuple(names), P)
+           settings.max_steps, settings.adjoint, settings.sensitivity_tolerance, tuple(names), P)
     if key in _WINDOW_FNS:
         return _WINDOW_FNS[key]
     n_loc = _N_STATES[conf]
@@ -675,10 +677,15 @@ def _window_functions(param, conf, settings, names, P):
         return res, sim.result
 
     def block(theta_ext, base, sig, inputs, targets, mask, index, loc):
-        sub = theta_ext[index]
-        f = lambda s: r(theta_ext.at[index].set(s), base, sig, inputs, targets, mask, loc)
-        (res, code), J = f(sub), jax.jacfwd(lambda s: f(s)[0])(sub)
-        return res, J, code
+        def build(s):
+            te = theta_ext.at[index].set(s)
+            init = inputs.initial.at[:n_loc].add(scale * te[loc])
+            return param.unpack(te[:P], base), eqx.tree_at(lambda i: i.initial, inputs, init)
+
+        sim, jac = simulate_sensitivities(build, theta_ext[index], conf, settings)
+        res = jnp.concatenate([jnp.where(mask, (sim.signals[k] - targets[k]) / sig[k], 0.0) for k in names])
+        J = jnp.concatenate([jnp.where(mask[:, None], jac[k] / sig[k], 0.0) for k in names])
+        return res, J, sim.result
 
     fns = (jax.jit(jax.vmap(block, in_axes=(None, None, None, 0, 0, 0, 0, 0))),
            jax.jit(jax.vmap(r, in_axes=(None, None, None, 0, 0, 0, 0))))
@@ -1026,11 +1033,15 @@ def fit_json(rec: Recording, circuit: Circuit, result_stages: list, metrics_: di
             "friction": {"positive": branch(fr.positive), "negative": branch(fr.negative)},
             "vessel": {"dead_volume_m3": float(circuit.vessel.dead_volume)},
             "extras": {},
+            # Extension of the format: the sensors' fitted offsets (SI; reported = true + offset,
+            # supply: the valve sees measured - offset).
+            "sensors": {"offsets": {k: float(v) for e in circuit.effects if e.name == "sensor_offsets"
+                                    for k, v in e.values().items()}},
         },
         "fixed": sorted(all_names - trained),
         "metrics": metrics_,
-        "optimizer": {"name": "kneeid.fit.SparseLM (block-sparse Levenberg-Marquardt, forward-mode Jacobians "
-                              "through diffrax)", "iterations": iterations,
+        "optimizer": {"name": "kneeid.fit.SparseLM (block-sparse Levenberg-Marquardt, forward sensitivities "
+                              "under full error control)", "iterations": iterations,
                       "converged": all(s["converged"] for s in result_stages),
                       "seconds": float(sum(s["seconds"] for s in result_stages)), "stages": result_stages},
     }
@@ -1087,11 +1098,20 @@ def run_fit_cli(args):
     circuit = thesis_circuit(args.flow_function, args.discharge)
     if args.start.startswith("perturbed"):
         circuit = perturb(circuit, int(args.start.split(":")[1]) if ":" in args.start else 0)
+    extra_groups = ()
+    if not args.no_sensor_offsets:
+        # Every transducer of a rig carries a bias of a few hundred Pa (mN, um) that no
+        # physics explains; fitted with each stage (the "effects" group holds only them here).
+        from .effects import SensorOffsets
+
+        circuit = eqx.tree_at(lambda c: c.effects, circuit, (SensorOffsets(),))
+        extra_groups = ("effects",)
     log = lambda s: print(s, flush=True)
     log(f"kneeid fit {args.file}: {len(train)} training tests, {len(held)} held out")
     stages_run, trained, states = [], set(), {}
     for stage in (args.train or ["orifice", "cylinder", "joint"]):
         groups, confs = STAGES[stage]
+        groups = tuple(groups) + extra_groups
         ids = [t for t in train if rec.tests[t].configuration in confs]
         if not ids:
             continue

@@ -114,3 +114,65 @@ def test_simulations_batch_with_vmap(circuit):
     for k, i in enumerate(ins):
         single = circuit.simulate("vessel", i).signals["p_vessel"]
         np.testing.assert_allclose(sims.signals["p_vessel"][k], single, rtol=1e-9)
+
+
+def _sensitivity_problem(circuit, inputs):
+    """s -> (circuit, inputs): dead volume V_0A and Coulomb friction (relative), initial p_A
+    (bar), and the time constant of a frictional lag (10 ms units)."""
+    from kneeid.effects import make_effect
+
+    c0 = eqx.tree_at(lambda c: c.effects, circuit, (make_effect("frictional_lag"),))
+
+    def build(s):
+        c = eqx.tree_at(lambda c: (c.cylinder.V_0A, c.friction.positive.F_cf, c.effects[0].tau_s), c0,
+                        (c0.cylinder.V_0A * s[0], c0.friction.positive.F_cf * s[1], 0.01 * s[3]))
+        return c, eqx.tree_at(lambda i: i.initial, inputs, inputs.initial.at[0].add(1e5 * (s[2] - 1.0)))
+
+    return build
+
+
+def test_sensitivities_match_finite_differences_on_a_sine(circuit):
+    from kneeid.circuit import simulate_sensitivities
+
+    t = np.arange(0.0, 1.0, 2e-3)
+    th = np.arange(0.0, 1.0, 1e-2)
+    inp = make_inputs(t, 5.1 + 0.8 * np.sin(2 * np.pi * 2.0 * th), th, np.full(t.shape, 7e5),
+                      initial=[4e5, 4.6e5, 0.0])
+    build = _sensitivity_problem(circuit, inp)
+    s0 = jnp.ones(4)
+    sim, J = jax.jit(lambda s: simulate_sensitivities(build, s, "cylinder_free", SolverSettings(rtol=1e-8, atol=1e-8)))(s0)
+    assert int(sim.result) == 0
+    fine = SolverSettings(rtol=1e-11, atol=1e-11, max_steps=400_000)
+    f = jax.jit(lambda s: build(s)[0].simulate("cylinder_free", build(s)[1], fine).signals)
+    h = 1e-5
+    for j in range(4):
+        e = np.zeros(4)
+        e[j] = h
+        plus, minus = f(s0 + e), f(s0 - e)
+        for k in ("p_A", "p_B", "x"):
+            fd = (np.asarray(plus[k]) - np.asarray(minus[k])) / (2 * h)
+            err = np.abs(np.asarray(J[k][:, j]) - fd).max() / np.abs(fd).max()
+            assert err < 5e-3, (k, j, err)
+
+
+def test_sensitivities_through_end_stops_agree_with_the_discrete_derivative(circuit):
+    """Where differentiating the solver is stable (no stiff effect), the forward sensitivities
+    and ``jax.jacfwd`` through the solve give the same Jacobian, impacts included."""
+    from kneeid.circuit import simulate_sensitivities
+
+    inp = square_inputs([7.0, 3.0], [0.4, 0.6], fs=500.0, initial=[3e5, 3e5, 0.0])
+    build = _sensitivity_problem(circuit, inp)
+    s0 = jnp.ones(4)
+    st = SolverSettings(rtol=1e-8, atol=1e-8, adjoint="forward")
+    sim, J = jax.jit(lambda s: simulate_sensitivities(build, s, "cylinder_free", st))(s0)
+    x = np.asarray(sim.signals["x"])
+    assert x.max() > 0.0799 and x.min() < -0.0795  # both stops are hit
+    Jd = jax.jit(jax.jacfwd(lambda s: build(s)[0].simulate("cylinder_free", build(s)[1], st).signals))(s0)
+    for k in ("p_A", "p_B", "x"):
+        a, b = np.asarray(J[k]), np.asarray(Jd[k])
+        assert np.all(np.isfinite(a))
+        err = np.abs(a - b) / np.abs(b).max(axis=0)
+        # At an impact the two differ by a few percent of the column's peak (the discrete
+        # derivative belongs to one step sequence through a 10 um contact); elsewhere they agree.
+        assert np.all(err.max(axis=0) < 5e-2), (k, err.max(axis=0))
+        assert np.all(np.quantile(err, 0.98, axis=0) < 2e-3), (k, np.quantile(err, 0.98, axis=0))

@@ -38,7 +38,9 @@ from kneeid.rig import EFFECTS, VirtualRig  # noqa: E402
 DEV = [
     ("null_a", {}, 201),
     ("pressure_dependent_friction", {"pressure_dependent_friction": {"kappa": 0.15}}, 202),
-    ("valve_null_offset", {"valve_null_offset": {"offset_V": 0.04}}, 203),
+    # 0.04 V left the nominal fit at 2L/n = 58 (session 4), far beyond the issue's ~2x noise;
+    # the excess scales with the offset squared, so 0.01 V.
+    ("valve_null_offset", {"valve_null_offset": {"offset_V": 0.01}}, 203),
     ("valve_spool_dynamics", {"valve_spool_dynamics": {"f_n_hz": 25.0, "zeta": 0.8}}, 204),
     ("sensor_delay", {"sensor_delay": {"signal": "p_A", "delay_s": 0.004}}, 205),
     ("frictional_lag", {"frictional_lag": {"tau_s": 0.02}}, 206),
@@ -55,12 +57,12 @@ DEV = [
 HELDBACK = [
     ("hb_null", {}, 901),
     ("hb_pressure_dependent_friction", {"pressure_dependent_friction": {"kappa": 0.2}}, 902),
-    ("hb_valve_null_offset", {"valve_null_offset": {"offset_V": -0.05}}, 903),
+    ("hb_valve_null_offset", {"valve_null_offset": {"offset_V": -0.012}}, 903),
     ("hb_sensor_delay", {"sensor_delay": {"signal": "x", "delay_s": 0.005}}, 904),
     ("hb_frictional_lag", {"frictional_lag": {"tau_s": 0.03}}, 905),
     ("hb_valve_leakage", {"valve_leakage": {"G_kg_s_Pa": 0.9e-11}}, 906),
     ("hb_spool", {"valve_spool_dynamics": {"f_n_hz": 20.0, "zeta": 0.7}}, 907),
-    ("hb_pair_offset_delay", {"valve_null_offset": {"offset_V": 0.05}, "sensor_delay": {"signal": "p_B", "delay_s": 0.005}}, 908),
+    ("hb_pair_offset_delay", {"valve_null_offset": {"offset_V": 0.012}, "sensor_delay": {"signal": "p_B", "delay_s": 0.005}}, 908),
 ]
 
 

@@ -5,7 +5,7 @@ over the whole candidate library and its figures are written, plus two of this s
 the 2 Hz free-rod position before/after and the friction force against velocity (hysteresis)
 of the fitted lag model.
 
-    python experiments/discover_frictional_lag.py [--out out/frictional_lag] [--tau 0.03]
+    python experiments/discover_frictional_lag.py [--out out/frictional_lag] [--tau 0.03] [--top 3]
 """
 
 import argparse
@@ -28,6 +28,8 @@ def main():
     ap.add_argument("--out", default="out/frictional_lag")
     ap.add_argument("--tau", type=float, default=0.03)
     ap.add_argument("--seed", type=int, default=427)
+    ap.add_argument("--top", type=int, default=3, help="candidates fitted (as kneeid diagnose --top)")
+    ap.add_argument("--candidate-steps", type=int, default=8, help="LM iterations per candidate fit")
     a = ap.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -37,7 +39,8 @@ def main():
             diagnosis_protocols(), output_rate_hz=200.0)
         write_recording(rec, path)
     rec = read_recording(path)
-    rep = diagnose(rec, out / "diagnosis", log=lambda s: print(s, flush=True))
+    rep = diagnose(rec, out / "diagnosis", top=a.top, candidate_steps=a.candidate_steps,
+                   log=lambda s: print(s, flush=True))
     print(f"conclusion: {rep['conclusion']} (truth: frictional_lag, tau {a.tau} s)")
     lag = next((f for f in rep["findings"] if f["effect"] == "frictional_lag"), None)
     if lag and lag.get("parameters"):

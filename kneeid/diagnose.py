@@ -24,7 +24,10 @@ Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
    windows and on the held-out tests' windows (every parameter fixed, only the windows'
    initial states re-estimated): 2 (L_nominal - L_candidate) / phi >= chi2_k(1 - alpha), with the
    over-dispersion phi the nominal loss per residual (McCullagh and Nelder 1989, sec 9.2).
-   Both must pass. When nothing passes the conclusion is ``none``.
+   L_nominal is the better of the control fit and the candidate's fit with the candidate set
+   back to its null (states re-estimated): the nominal model's best known point, so a gain
+   carried by the re-estimated nuisance parameters is not credited to the effect.
+   Both must pass, and the fitted magnitude must be one the data resolve. When nothing passes the conclusion is ``none``.
 
 The report follows ``docs/spec/diagnosis-report.md`` (``report.json``), with ``report.md``
 and figures beside it.
@@ -239,11 +242,12 @@ class _Fitter:
     def n_residuals(self) -> int:
         return int(sum(b.mask.sum() * len(b.targets) for b in self.batches))
 
-    def heldout_loss(self, theta, free=(), steps: int = 4) -> float:
+    def heldout_loss(self, theta, free=(), steps: int = 4, states=None) -> float:
         """Data loss on these (held-out) windows with every parameter fixed at ``theta`` and
         only the window initial states re-estimated (a few LM iterations from the measured
-        states): prediction of tests the parameters never saw, judged like the fitted ones."""
-        th, st, _, _, _ = self.run(theta, {}, free, steps, lambda s: None)
+        states, or from ``states``): prediction of tests the parameters never saw, judged like
+        the fitted ones. (Globals are held only by a fitter made with ``pin_globals``.)"""
+        th, st, _, _, _ = self.run(theta, states or {}, free, steps, lambda s: None)
         return self.loss(theta, st, free)
 
     def run(self, theta, states, free, max_steps, log):
@@ -500,26 +504,41 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         th0 = starts[int(np.nanargmin(np.where(np.isfinite(losses), losses, np.nan)))]
         th, st, hist_c, it_c, _ = tr.run(th0, st_c, tuple(combo), candidate_steps, lambda s: None)
         L = tr.loss(th, st, tuple(combo))
-        Lh = (_Fitter(cp, rec, held, sigmas, window, pin_globals=True).heldout_loss(th, tuple(combo))
-              if held else L_held_ctrl)
+        held_fitter = _Fitter(cp, rec, held, sigmas, window, pin_globals=True) if held else None
+        Lh = held_fitter.heldout_loss(th, tuple(combo)) if held else L_held_ctrl
+        # The null model's loss is the best of two nominal-model fits: the control fit, and the
+        # candidate's own fit with the candidate set back to its null (window states
+        # re-estimated). A candidate fit also moves the nuisance parameters; if the loss it
+        # gains stays when the effect itself is removed, the effect did not earn it.
+        th_null = np.asarray(th).copy()
+        null_theta = _theta_at(cp, {n: LIBRARY[n].null for n in combo})
+        for n in combo:
+            th_null[cp.effect_slices[n]] = null_theta[cp.effect_slices[n]]
+        L_drop = _Fitter(cp, rec, train, sigmas, window, pin_globals=True).heldout_loss(th_null, tuple(combo), states=st)
+        Lh_drop = held_fitter.heldout_loss(th_null, tuple(combo)) if held else L_held_ctrl
+        L0, Lh0 = min(L_ctrl, L_drop), min(L_held_ctrl, Lh_drop)
         k = int(sum(len(cp.effect_slices[n]) for n in combo))
-        lr = 2.0 * (L_ctrl - L) / phi
-        lr_h = 2.0 * (L_held_ctrl - Lh) / phi_h
+        lr = 2.0 * (L0 - L) / phi
+        lr_h = 2.0 * (Lh0 - Lh) / phi_h
         crit = _chi2_quantile(1.0 - alpha, k)
         c_fit = cp.param.unpack(jnp.asarray(th), cp.base)
         # A magnitude below what the data resolve (e.g. a delay of a hundredth of a sample) is
         # not a finding, whatever it does to the loss.
         resolved = all(e.resolved() for e in c_fit.effects if e.name in combo)
         res = {"combo": list(combo), "theta": th, "states": st, "loss": L, "loss_held": Lh, "k": k,
+               "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
                "lr_train": lr, "lr_held": lr_h, "critical": crit, "problem": cp, "fitter": tr,
                "circuit": c_fit, "resolved": resolved,
                "accepted": bool(lr >= crit and (lr_h >= crit if held else True) and resolved)}
-        log(f"  {'+'.join(combo):40s} train LR {lr:10.1f}  held-out LR {lr_h:10.1f}  (chi2 crit {crit:.1f}, "
+        log(f"  {'+'.join(combo):40s} loss {L:.1f} (control {L_ctrl:.1f}, effect removed {L_drop:.1f}); "
+            f"held out {Lh:.1f} ({L_held_ctrl:.1f}, {Lh_drop:.1f})")
+        log(f"  {'':40s} train LR {lr:10.1f}  held-out LR {lr_h:10.1f}  (chi2 crit {crit:.1f}, "
             f"k {k}){'' if resolved else ', magnitude below resolution'} -> "
             f"{'accepted' if res['accepted'] else 'rejected'}")
         _release_compiled()
         if out is not None:  # partial results of a long run are kept
-            done.append({k: res[k] for k in ("combo", "loss", "loss_held", "k", "lr_train", "lr_held", "critical",
+            done.append({k: res[k] for k in ("combo", "loss", "loss_held", "loss_effect_removed",
+                                              "loss_held_effect_removed", "k", "lr_train", "lr_held", "critical",
                                               "resolved", "accepted")} | {"parameters": {
                 e.name: e.values() for e in res["circuit"].effects if e.name in combo}})
             _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,

@@ -102,8 +102,9 @@ class SolverSettings(eqx.Module):
     """Integration settings: ``solver`` ("tsit5" or "dopri5"; diffrax's implicit Kvaerno
     solvers are not offered: their VeryChord root finder reports divergence on this circuit's
     steps, see the issue notes), tolerances on the
-    scaled state (pressures in bar, x in cm, v in dm/s), first step, step budget and how
-    derivatives are taken (``adjoint``)."""
+    scaled state (pressures in bar, x in cm, v in dm/s), first step, step budget, how
+    derivatives through :meth:`Circuit.simulate` are taken (``adjoint``) and the tolerance of
+    the forward sensitivities of :func:`simulate_sensitivities` relative to the state's."""
 
     solver: str = eqx.field(static=True, default="tsit5")
     rtol: float = eqx.field(static=True, default=1e-6)

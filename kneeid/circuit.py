@@ -444,7 +444,10 @@ def simulate_sensitivities(build, s: Array, configuration: str,
     The configurations without an ODE of their own (``cylinder_driven``) are differentiated
     through :meth:`Circuit.simulate` by ``jax.jacfwd``."""
     if configuration == "cylinder_driven":
-        sim_of = lambda ss: build(ss)[0].simulate(configuration, build(ss)[1], settings)
+        def sim_of(ss):
+            c, i = build(ss)
+            return c.simulate(configuration, i, settings)
+
         sim = sim_of(s)
         jac = jax.jacfwd(lambda ss: sim_of(ss).signals)(s)
         return sim, jac

@@ -113,7 +113,14 @@ class NumpyVessel:
         return out
 
 
-def bench_scipy(quick=False):
+class _Budget(Exception):
+    pass
+
+
+def bench_scipy(quick=False, budget_s=1200.0):
+    """kneeid's fit against the SciPy reference from the same start. The reference is stopped after
+    ``budget_s`` seconds; if it has not reached kneeid's loss by then, the speed-up is reported as a
+    lower bound (budget / kneeid's time)."""
     from scipy.optimize import least_squares
 
     rec = read_recording(DATA)
@@ -136,7 +143,7 @@ def bench_scipy(quick=False):
     res = fit(start, rec, tests, ("valve.A_eff",), window=None, max_steps=30, log=lambda s: None,
               window_states=False, table_prior=False)
     kneeid_s = time.perf_counter() - t0
-    kneeid_loss = float(res.loss_history[-1])
+    kneeid_own_loss = float(res.loss_history[-1])
 
     models = [NumpyVessel(truth, rec.tests[t]) for t in tests]
     names = param.names()
@@ -164,22 +171,49 @@ def bench_scipy(quick=False):
     trace = []
     t_start = time.perf_counter()
 
+    # Both fits are judged on the reference's own loss (plain squares, NumPy model): kneeid's
+    # optimum is evaluated there, and SciPy's time is the time to come within 0.1 % of it.
+    th_k = np.asarray(param.pack(res.circuit))
+    r_k = residuals(th_k[idx])
+    kneeid_loss = 0.5 * float(r_k @ r_k)
+    target = kneeid_loss * 1.001
+    print(f"  kneeid: {kneeid_s:.1f} s to loss {kneeid_loss:.6g} (on the reference's loss); SciPy reference "
+          f"(budget {budget_s:.0f} s) ...", flush=True)
+
     def traced(x):
+        elapsed = time.perf_counter() - t_start
+        if elapsed > budget_s:
+            raise _Budget
         r = residuals(x)
         trace.append((time.perf_counter() - t_start, 0.5 * float(r @ r)))
+        if len(trace) % 10 == 1:
+            print(f"  scipy evaluation {len(trace)}: {trace[-1][0]:.0f} s, loss {trace[-1][1]:.6g} "
+                  f"(best {min(f for _, f in trace):.6g}, kneeid {kneeid_loss:.6g})", flush=True)
+        if trace[-1][1] <= target:
+            raise _Budget  # reached kneeid's loss: the time to it is what is compared
         return r
 
-    sol = least_squares(traced, th0[idx], method="trf", jac="2-point", x_scale=1.0, xtol=1e-10, ftol=1e-10,
-                        max_nfev=400)
+    stopped = None
+    try:
+        # diff_step: the default (~1e-8 relative) differences the adaptive solver's own error
+        # (rtol 1e-6) and least_squares then makes no progress (measured: loss 2.16e7 -> 1.76e7
+        # in 156 evaluations); 1e-4 relative in log-area is well above that noise.
+        sol = least_squares(traced, th0[idx], method="trf", jac="2-point", diff_step=1e-4, x_scale=1.0,
+                            xtol=1e-10, ftol=1e-10, max_nfev=400)
+        stopped = f"least_squares finished: {sol.message}"
+    except _Budget:
+        stopped = "reached kneeid's loss" if trace and trace[-1][1] <= target else f"budget of {budget_s:.0f} s spent"
     scipy_total = time.perf_counter() - t_start
-    target = kneeid_loss * 1.001
     reach = next((t for t, f in trace if f <= target), None)
-    ref_final = float(sol.cost)
+    ref_final = float(min(f for _, f in trace))
     return {"tests": tests, "parameters": len(idx), "start": "A_eff x 0.7 on every trained entry",
-            "kneeid": {"seconds_including_compile": kneeid_s, "final_loss": kneeid_loss, "iterations": res.iterations},
+            "kneeid": {"seconds_including_compile": kneeid_s, "final_loss": kneeid_loss, "iterations": res.iterations,
+                       "final_loss_own_metric": kneeid_own_loss},
+            "loss": "0.5 sum((p_sim - p_meas) / sigma)^2 at 100 Hz, NumPy model",
             "scipy": {"seconds_total": scipy_total, "final_loss": ref_final, "evaluations": len(trace),
-                      "seconds_to_kneeid_loss": reach, "method": "solve_ivp LSODA rtol 1e-6 atol 1 Pa, piecewise; "
-                      "least_squares trf, 2-point FD Jacobian"},
+                      "seconds_to_kneeid_loss": reach, "stopped": stopped,
+                      "seconds_per_evaluation": scipy_total / max(len(trace), 1), "method": "solve_ivp LSODA rtol 1e-6 atol 1 Pa, piecewise; "
+                      "least_squares trf, 2-point FD Jacobian, diff_step 1e-4"},
             "speedup": (reach / kneeid_s) if reach else None,
             "speedup_lower_bound": None if reach else scipy_total / kneeid_s,
             "target": ">= 30x"}
@@ -296,7 +330,8 @@ def markdown(rep):
         L += ["## kneeid vs SciPy (same fit, same start)", "",
               f"{s['parameters']} areas on {len(s['tests'])} vessel tests. kneeid: {s['kneeid']['seconds_including_compile']:.1f} s "
               f"(including compilation) to loss {s['kneeid']['final_loss']:.6g}; SciPy: {s['scipy']['seconds_to_kneeid_loss'] or float('nan'):.1f} s "
-              f"to the same loss ({s['scipy']['evaluations']} residual evaluations, final {s['scipy']['final_loss']:.6g}). "
+              f"to the same loss ({s['scipy']['evaluations']} residual evaluations, {s['scipy']['seconds_per_evaluation']:.1f} s each; "
+              f"best {s['scipy']['final_loss']:.6g}; stopped: {s['scipy']['stopped']}). "
               f"Speed-up **{sp}** (target {s['target']}).", ""]
     if "gradient" in rep:
         L += ["## Value-and-gradient over loss", "", "| problem | parameters | loss (s) | value+grad (s) | ratio (target <= 5) |", "|---|---|---|---|---|"]
@@ -325,6 +360,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="*", default=["rtf", "gradient", "batching", "coldstart", "scipy"])
     ap.add_argument("--quick", action="store_true", help="smaller problems (for a smoke test)")
+    ap.add_argument("--scipy-budget", type=float, default=1200.0, help="seconds the SciPy reference may run")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     a = ap.parse_args()
     import platform
@@ -332,7 +368,7 @@ def main():
     rep = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, "
                       f"{jax.devices()[0].platform}", "date": time.strftime("%Y-%m-%d %H:%M")}
     fns = {"rtf": bench_rtf, "gradient": bench_gradient, "batching": lambda: bench_batching(a.quick),
-           "coldstart": bench_coldstart, "scipy": lambda: bench_scipy(a.quick)}
+           "coldstart": bench_coldstart, "scipy": lambda: bench_scipy(a.quick, a.scipy_budget)}
     for k in a.only:
         print(f"benchmark {k} ...", flush=True)
         rep[k] = fns[k]()

@@ -53,6 +53,9 @@ from .signals import moving_average
 #: quantities; u_neutral is held: freeing it is the valve_null_offset candidate).
 NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.beta", "friction", "cylinder.dead_volumes", "effects")
 _PIN = 1e12
+#: Start of a candidate's fit: its probe magnitude times these factors, each with the nuisance
+#: parameters re-fitted (magnitude held) before the best is released (see ``fit_combo``).
+PROFILE_FACTORS = (1.0, 2.0, 4.0, 8.0)
 SIGNAL_UNITS = {"p_vessel": "Pa", "p_A": "Pa", "p_B": "Pa", "x": "m", "F": "N"}
 
 
@@ -250,14 +253,34 @@ class _Fitter:
         th, st, _, _, _ = self.run(theta, states or {}, free, steps, lambda s: None)
         return self.loss(theta, st, free)
 
-    def run(self, theta, states, free, max_steps, log):
+    def run(self, theta, states, free, max_steps, log, hold=None):
+        """``max_steps`` LM iterations from ``theta`` and window ``states`` with the candidates
+        ``free`` trained; ``hold``: further entries of theta held at their start values."""
         lm = self.lm(free)
         lm.theta0 = np.concatenate([np.asarray(theta), np.zeros(lm.L)])  # pins hold the start values
         full = self.full(theta, states, free)
-        full, history, it, converged, _ = lm.run(full, max_steps, log)
+        Q = lm.Q
+        if hold is not None and len(hold):
+            lm.Q = Q.copy()
+            lm.Q[hold, hold] += _PIN
+        try:
+            full, history, it, converged, _ = lm.run(full, max_steps, log)
+        finally:
+            lm.Q = Q
         P = len(self.prob.names)
         new_states = dict(zip(lm.local_names, np.asarray(full[P:]).tolist()))
         return np.asarray(full[:P]), new_states, history, it, converged
+
+
+def _transfer(theta_src, names_src, names_dst, theta_dst) -> np.ndarray:
+    """``theta_dst`` with every entry whose name it shares with ``names_src`` taken from
+    ``theta_src``."""
+    out = np.asarray(theta_dst, float).copy()
+    pos = {n: i for i, n in enumerate(names_src)}
+    for j, n in enumerate(names_dst):
+        if n in pos:
+            out[j] = float(theta_src[pos[n]])
+    return out
 
 
 def _chi2_sf(x, k):
@@ -397,7 +420,7 @@ def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candida
 # ----------------------------------------------------------------------------- the pipeline
 
 def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: int = 3, alpha: float = 1e-3,
-             max_steps: int = 20, candidate_steps: int = 8, window: float = 1.0, log=print,
+             max_steps: int = 20, candidate_steps: int = 8, profile_steps: int = 2, window: float = 1.0, log=print,
              plots: bool = True, start: Circuit | None = None) -> dict:
     """Run the whole diagnosis on a recording; returns the report (and writes it, with
     figures and ``report.md``, to ``out`` when given). ``candidates``: effect names to
@@ -491,18 +514,49 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # started at their probe magnitudes (several have no gradient at the null).
         cp = _problem(control, list(combo))
         tr = _Fitter(cp, rec, train, sigmas, window)
-        # Start where the data put it: the best of the null, the probe and the score step's
-        # linearised estimate (projected on the bounds).
         lo, hi = cp.param.bounds()
-        starts = [_theta_at(cp, {}), _theta_at(cp, {n: LIBRARY[n].probe for n in combo})]
-        est = _theta_at(cp, {})
-        for n in combo:
-            idx = cp.effect_slices[n]
-            est[idx] = np.clip(np.asarray(by_name[n]["estimate"]), lo[idx], hi[idx])
-        starts.append(est)
-        losses = [tr.loss(th, st_c, tuple(combo)) for th in starts]
-        th0 = starts[int(np.nanargmin(np.where(np.isfinite(losses), losses, np.nan)))]
-        th, st, hist_c, it_c, _ = tr.run(th0, st_c, tuple(combo), candidate_steps, lambda s: None)
+        eff_idx = np.concatenate([cp.effect_slices[n] for n in combo])
+        profile = []
+        if len(combo) == 1:
+            # Profile start: the nominal fit has absorbed what it could of the effect into the
+            # nuisance parameters (a frictional lag into the Stribeck curve, say), so at those
+            # values the effect at its true magnitude makes the fit worse and a local search from
+            # a small probe stays small (measured on a 30 ms lag: 6 steps from 10 ms -> 5 ms).
+            # Magnitudes on a geometric grid from the probe, and the score step's linearised
+            # estimate, each with the nuisance parameters re-fitted for a few steps with the
+            # magnitude held; the fit starts from the best.
+            n = combo[0]
+            cls = LIBRARY[n]
+            grid = [(f"probe x {f:g}", _theta_at(cp, {n: {k: np.asarray(cls.null[k], float)
+                                                          + f * (np.asarray(v, float) - np.asarray(cls.null[k], float))
+                                                          for k, v in cls.probe.items()}}))
+                    for f in PROFILE_FACTORS]
+            est = _theta_at(cp, {})
+            est[eff_idx] = np.clip(np.asarray(by_name[n]["estimate"]), lo[eff_idx], hi[eff_idx])
+            grid.append(("score estimate", est))
+            for label, th_g in grid:
+                th_g = np.clip(th_g, lo, hi)
+                if profile_steps > 0:
+                    th_g, st_g, _, _, _ = tr.run(th_g, st_c, tuple(combo), profile_steps, lambda s: None, hold=eff_idx)
+                else:
+                    st_g = st_c
+                L_g = tr.loss(th_g, st_g, tuple(combo))
+                c_g = cp.param.unpack(jnp.asarray(th_g), cp.base)
+                profile.append({"start": label, "loss": float(L_g), "theta": th_g, "states": st_g,
+                                "parameters": next(e.values() for e in c_g.effects if e.name == n)})
+                log(f"    profile {n} {label:16s} loss {L_g:.1f}")
+            ok = [p for p in profile if np.isfinite(p["loss"])]
+            best = min(ok, key=lambda p: p["loss"]) if ok else {"theta": grid[0][1], "states": st_c}
+            th0, st0 = best["theta"], best["states"]
+        else:
+            # A pair starts from its members' own fits: the first's nuisance parameters and
+            # each member's fitted magnitude.
+            th0 = _transfer(fits[combo[:1]]["theta"], fits[combo[:1]]["problem"].names, cp.names, _theta_at(cp, {}))
+            for n in combo:
+                src = fits[(n,)]
+                th0[cp.effect_slices[n]] = np.asarray(src["theta"])[src["problem"].effect_slices[n]]
+            st0 = fits[combo[:1]]["states"]
+        th, st, hist_c, it_c, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: None)
         L = tr.loss(th, st, tuple(combo))
         held_fitter = _Fitter(cp, rec, held, sigmas, window, pin_globals=True) if held else None
         Lh = held_fitter.heldout_loss(th, tuple(combo)) if held else L_held_ctrl
@@ -529,6 +583,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
                "lr_train": lr, "lr_held": lr_h, "critical": crit, "problem": cp, "fitter": tr,
                "circuit": c_fit, "resolved": resolved,
+               "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile],
                "accepted": bool(lr >= crit and (lr_h >= crit if held else True) and resolved)}
         log(f"  {'+'.join(combo):40s} loss {L:.1f} (control {L_ctrl:.1f}, effect removed {L_drop:.1f}); "
             f"held out {Lh:.1f} ({L_held_ctrl:.1f}, {Lh_drop:.1f})")
@@ -539,7 +594,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         if out is not None:  # partial results of a long run are kept
             done.append({k: res[k] for k in ("combo", "loss", "loss_held", "loss_effect_removed",
                                               "loss_held_effect_removed", "k", "lr_train", "lr_held", "critical",
-                                              "resolved", "accepted")} | {"parameters": {
+                                              "resolved", "accepted", "profile")} | {"parameters": {
                 e.name: e.values() for e in res["circuit"].effects if e.name in combo}})
             _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,
                                                       "fits": done})
@@ -803,7 +858,8 @@ def run_diagnose_cli(args):
         raise SystemExit(f"kneeid diagnose: {out / 'report.json'} exists (use --force to replace it)")
     log = lambda s: print(s, flush=True)
     diagnose(rec, out, candidates=args.candidates, top=args.top, alpha=args.alpha, max_steps=args.max_steps,
-             candidate_steps=args.candidate_steps, log=log, plots=not args.no_plots)
+             candidate_steps=args.candidate_steps, profile_steps=args.profile_steps, log=log,
+             plots=not args.no_plots)
 
 
 __all__ = ["diagnose", "diagnosis_split", "locate_mismatch", "regime", "score_candidates", "report_markdown",

@@ -115,3 +115,35 @@ def test_schur_score_is_the_loss_decrease_of_a_linear_problem(rng):
     # A magnitude >= 0 whose data want it negative scores 0 (active set).
     neg = _schur_scores(A, -g, nuis, blocks[:1], np.ones(10, bool))[0]
     assert neg[0] == 0.0
+
+
+def test_held_entries_stay_at_their_start_and_the_rest_is_refitted():
+    """The candidate-start profile of the diagnosis re-fits the nominal parameters with the
+    candidate's magnitude held (``_Fitter.run(hold=...)``); released, the magnitude moves."""
+    from kneeid import thesis_circuit
+    from kneeid.diagnose import _Fitter, _problem, _theta_at, _transfer
+    from kneeid.fit import _sigmas
+    from kneeid.protocols import orifice_protocols
+    from kneeid.rig import VirtualRig
+
+    protos = [p for p in orifice_protocols() if p.test_id in {"orifice_A_charge_5p4", "orifice_A_discharge_4p6"}]
+    rec = VirtualRig(effects={"valve_null_offset": {"offset_V": 0.03}}, seed=8).record(protos, output_rate_hz=200.0)
+    ids = list(rec.tests)
+    prob = _problem(thesis_circuit(), ["valve_null_offset"])
+    tr = _Fitter(prob, rec, ids, _sigmas(rec, ids), 1.0)
+    free = ("valve_null_offset",)
+    idx = prob.effect_slices["valve_null_offset"]
+    th0 = _theta_at(prob, {"valve_null_offset": {"offset_V": 0.01}})
+    L0 = tr.loss(th0, {}, free)
+    th_h, st_h, _, _, _ = tr.run(th0, {}, free, 2, lambda s: None, hold=idx)
+    # Held by a prior of precision 1e12 (theta units), so to within gradient / 1e12.
+    assert np.allclose(th_h[idx], th0[idx], rtol=1e-4, atol=0.0)
+    assert tr.loss(th_h, st_h, free) < L0
+    assert np.max(np.abs(np.delete(th_h - th0, idx))) > 1e-4
+    th_f, _, _, _, _ = tr.run(th_h, st_h, free, 3, lambda s: None)
+    c = prob.param.unpack(th_f, prob.base)
+    got = float(next(e for e in c.effects if e.name == "valve_null_offset").offset_V)
+    assert abs(got - 0.03) < abs(0.01 - 0.03)
+    # _transfer copies by name and leaves the rest.
+    out = _transfer(np.array([1.0, 2.0]), ["a", "b"], ["b", "c"], np.array([7.0, 8.0]))
+    assert out.tolist() == [2.0, 8.0]

@@ -143,6 +143,12 @@ def bench_scipy(quick=False, budget_s=1200.0):
     res = fit(start, rec, tests, ("valve.A_eff",), window=None, max_steps=30, log=lambda s: None,
               window_states=False, table_prior=False)
     kneeid_s = time.perf_counter() - t0
+    # The same fit again in this process: compiled code reused (what a second fit, a restart or
+    # a sweep over starts costs).
+    t0 = time.perf_counter()
+    fit(start, rec, tests, ("valve.A_eff",), window=None, max_steps=30, log=lambda s: None,
+        window_states=False, table_prior=False)
+    kneeid_warm_s = time.perf_counter() - t0
     kneeid_own_loss = float(res.loss_history[-1])
 
     models = [NumpyVessel(truth, rec.tests[t]) for t in tests]
@@ -207,7 +213,8 @@ def bench_scipy(quick=False, budget_s=1200.0):
     reach = next((t for t, f in trace if f <= target), None)
     ref_final = float(min(f for _, f in trace))
     return {"tests": tests, "parameters": len(idx), "start": "A_eff x 0.7 on every trained entry",
-            "kneeid": {"seconds_including_compile": kneeid_s, "final_loss": kneeid_loss, "iterations": res.iterations,
+            "kneeid": {"seconds_including_compile": kneeid_s, "seconds_compiled": kneeid_warm_s, "final_loss": kneeid_loss,
+                       "iterations": res.iterations,
                        "final_loss_own_metric": kneeid_own_loss},
             "loss": "0.5 sum((p_sim - p_meas) / sigma)^2 at 100 Hz, NumPy model",
             "scipy": {"seconds_total": scipy_total, "final_loss": ref_final, "evaluations": len(trace),
@@ -215,6 +222,7 @@ def bench_scipy(quick=False, budget_s=1200.0):
                       "seconds_per_evaluation": scipy_total / max(len(trace), 1), "method": "solve_ivp LSODA rtol 1e-6 atol 1 Pa, piecewise; "
                       "least_squares trf, 2-point FD Jacobian, diff_step 1e-4"},
             "speedup": (reach / kneeid_s) if reach else None,
+            "speedup_compiled": (reach / kneeid_warm_s) if reach else None,
             "speedup_lower_bound": None if reach else scipy_total / kneeid_s,
             "target": ">= 30x"}
 
@@ -332,7 +340,9 @@ def markdown(rep):
               f"(including compilation) to loss {s['kneeid']['final_loss']:.6g}; SciPy: {s['scipy']['seconds_to_kneeid_loss'] or float('nan'):.1f} s "
               f"to the same loss ({s['scipy']['evaluations']} residual evaluations, {s['scipy']['seconds_per_evaluation']:.1f} s each; "
               f"best {s['scipy']['final_loss']:.6g}; stopped: {s['scipy']['stopped']}). "
-              f"Speed-up **{sp}** (target {s['target']}).", ""]
+              f"Speed-up **{sp}** (target {s['target']})"
+              + (f"; with kneeid's code already compiled ({s['kneeid']['seconds_compiled']:.1f} s) "
+                 f"{s['speedup_compiled']:.1f}x." if s.get("speedup_compiled") else "."), ""]
     if "gradient" in rep:
         L += ["## Value-and-gradient over loss", "", "| problem | parameters | loss (s) | value+grad (s) | ratio (target <= 5) |", "|---|---|---|---|---|"]
         for k, v in rep["gradient"].items():

@@ -133,3 +133,112 @@ def initial_friction_from_map(circuit: Circuit, rec: Recording, test_ids, log=pr
         + ", ".join(f"{k} {v['rms_N']:.3g} N ({v['points']} points)" for k, v in rep.items() if v["rms_N"] is not None))
     return eqx.tree_at(lambda c: c.friction, circuit, fr), {"points": len(pts), **rep}
 
+
+
+def _psi_extended(r, b, a, beta):
+    """Eq 4.19 (square restored, errata item 1) without the model's smoothing (NumPy)."""
+    s = np.clip((r - b) / max(a - b, 1e-9), 0.0, 1.0)
+    return np.where(r >= a, 0.0, PSI_CHOKED * (1.0 - s**2) ** beta)
+
+
+def _segment(test) -> tuple[slice, float]:
+    """The hold of an orifice test at its test command: of the holds between command changes,
+    the one over which the vessel pressure rises most (a charge) or falls most (a discharge);
+    the other hold only resets the vessel. Returns (samples, command in V)."""
+    u = np.asarray(test.data["u"])
+    p = np.asarray(test.data["p_vessel"])
+    kind = test.attrs.get("kind", "")
+    if kind not in ("orifice_charge", "orifice_discharge"):
+        raise ValueError(f"test kind {kind!r} is not an orifice charge or discharge")
+    edges = np.concatenate([[0], np.flatnonzero(np.abs(np.diff(u)) > 1e-3) + 1, [len(u)]])
+    holds = [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b - a >= 10]
+    if not holds:
+        raise ValueError("no command hold of 10 samples or more")
+    sign = 1.0 if kind == "orifice_charge" else -1.0
+    sl = max(holds, key=lambda h: sign * (p[h.stop - 1] - p[h.start]))
+    return sl, float(np.median(u[sl]))
+
+
+def flow_function_fit(test, circuit: Circuit, smooth: int = 9) -> dict:
+    """The thesis's per-test orifice identification (section 4.4.2, Table 4.2, extended
+    column): Eq 4.20 with Eq 4.13 and the extended flow function (Eq 4.19) fitted by least
+    squares to the discrete derivative of the moving-averaged vessel pressure over the test's
+    hold, with the cracking ratio ``a`` predetermined as the largest recorded downstream to
+    upstream pressure ratio (at most 1), Cd at the circuit's constant value and the vessel
+    volume plus the circuit's dead volume. Bounds as Table 4.2: 0 <= b <= P_cr, 0 <= beta <= 1.
+    Returns the command (V), path kind (``inlet`` / ``exhaust``), A_eff (m^2), b, a, beta and
+    the RMS of the dP/dt residual (Pa/s)."""
+    from scipy.optimize import least_squares
+
+    from .gas import P_CR
+
+    sl, u_test = _segment(test)
+    d = test.data
+    t = np.asarray(d["t"])[sl]
+    p = moving_average(np.asarray(d["p_vessel"])[sl], smooth)
+    ps = moving_average(np.asarray(d["p_supply"])[sl], smooth)
+    dpdt = np.gradient(p, t)
+    volume = float(test.attrs["vessel_volume_m3"]) + float(circuit.vessel.dead_volume)
+    charge = test.attrs["kind"] == "orifice_charge"
+    p_u, p_d = (ps, p) if charge else (p, np.full_like(p, P_ATM))
+    r = p_d / p_u
+    a = float(min(np.max(r), 1.0))
+    alpha = float(circuit.heat.alpha_in if charge else circuit.heat.alpha_ex)
+    cd = float(circuit.valve.cd(0.0))
+    k = alpha * R_AIR * T_REF / volume * cd * p_u * np.sqrt(2.0 / (R_AIR * T_REF)) * (1.0 if charge else -1.0)
+    # The first samples carry the command step's transient and the moving average's edge.
+    keep = np.arange(len(t)) >= smooth
+    scale = max(float(np.std(dpdt[keep])), 1.0)
+    a0 = (choked_slope_area(t, p, ps, volume, circuit) if charge else exponential_discharge_area(t, p, volume, circuit))
+    a0 = a0 if np.isfinite(a0) and a0 > 0 else 1e-7
+
+    def res(x):
+        A, b, beta = np.exp(x[0]), x[1], x[2]
+        return (k * A * _psi_extended(r, b, a, beta) - dpdt)[keep] / scale
+
+    b_hi = min(P_CR, a - 1e-6)
+    x0 = np.array([np.log(a0), min(0.3, 0.9 * b_hi), 0.5])
+    sol = least_squares(res, x0, bounds=([np.log(1e-12), 0.0, 1e-3], [np.log(1e-2), b_hi, 1.0]), x_scale=[1.0, 0.1, 0.1])
+    rms = float(np.sqrt(np.mean((sol.fun * scale) ** 2)))
+    return {"test": test.attrs.get("test_id"), "u": u_test, "path": "inlet" if charge else "exhaust",
+            "A_eff": float(np.exp(sol.x[0])), "b": float(sol.x[1]), "a": a, "beta": float(sol.x[2]),
+            "rms_Pa_s": rms, "converged": bool(sol.success)}
+
+
+def classic_valve(circuit: Circuit, rec: Recording, test_ids, log=print) -> tuple[Circuit, list]:
+    """The valve tables the thesis's procedure gives: :func:`flow_function_fit` on every
+    orifice test of ``test_ids``, each estimate placed at its test command's grid node of its
+    path (channel and inlet / exhaust), nodes between estimated ones linearly interpolated in
+    u (as the thesis's lookup tables), nodes outside the tested range of a path left at the
+    ``circuit``'s values. Returns the circuit and the per-test estimates."""
+    v = circuit.valve
+    grid = np.asarray(v.u_grid) + float(v.u_neutral) - float(v.u_nominal)
+    est = {}
+    rows = []
+    for tid in test_ids:
+        test = rec.tests[tid]
+        if test.attrs.get("kind") not in ("orifice_charge", "orifice_discharge"):
+            continue
+        try:
+            e = flow_function_fit(test, circuit)
+        except (ValueError, KeyError) as exc:
+            log(f"  classic orifice fit: {tid} skipped ({exc})")
+            continue
+        e["test"] = tid
+        rows.append(e)
+        path = f"{test.attrs['channel']}_{e['path']}"
+        node = int(np.argmin(np.abs(grid - e["u"])))
+        est.setdefault(path, {})[node] = e
+    tables = {}
+    for path, by_node in est.items():
+        tb = getattr(v, path)
+        nodes = np.array(sorted(by_node))
+        vals = {f: np.asarray(getattr(tb, f), float).copy() for f in ("A_eff", "b", "a", "beta")}
+        span = np.arange(nodes[0], nodes[-1] + 1)
+        for f in vals:
+            y = np.array([by_node[n][f] for n in nodes])
+            vals[f][span] = np.interp(span, nodes, y)
+        tables[path] = dataclasses.replace(tb, **{f: jnp.asarray(x) for f, x in vals.items()})
+    for path, tb in tables.items():
+        circuit = eqx.tree_at(lambda c, p=path: getattr(c.valve, p), circuit, tb)
+    return circuit, rows

@@ -486,13 +486,13 @@ class FitResult:
     window_states: dict = dataclasses.field(default_factory=dict)
 
 
-#: Solver settings of the fits. Tighter than the simulation default (1e-6) because the
-#: forward-mode tangents are not error-controlled: near a stiff equilibrium (a vessel held at
-#: supply pressure through a wide-open orifice, time constant ~0.1 ms) the controller lets the
-#: step grow to the stability limit, where the primal stays within tolerance but its tangent
-#: oscillates and grows without bound (seen: |dp/dA| of 1e17 against 4e5 by finite differences
-#: at 1e-6; correct at 1e-8). Error control on the sensitivities themselves is the full fix.
-FIT_SETTINGS = SolverSettings(rtol=1e-8, atol=1e-8, adjoint="forward")
+#: Solver settings of the fits. The Jacobians come from the forward sensitivity equations
+#: under the same error control as the state (``simulate_sensitivities``), so the default
+#: tolerance serves: with forward-mode tangents through the solve instead, 1e-8 was needed
+#: (near a stiff equilibrium the tangent grew without bound at 1e-6). Measured on the SciPy
+#: benchmark's fit (4 vessel tests, A_eff from 0.7 x truth): 1e-8 -> 1e-6 takes the warm fit from 26.2 s to
+#: 10.4 s, same iterations, final loss 3112.0 -> 3109.6.
+FIT_SETTINGS = SolverSettings(rtol=1e-6, atol=1e-6, adjoint="forward")
 
 
 def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b", "valve.beta", "friction",
@@ -1150,6 +1150,7 @@ def run_fit_cli(args):
         m[tid]["_heldout"] = tid in held
     doc = fit_json(rec, circuit, stages_run, m, trained)
     doc["split"] = {"train": train, "heldout": held}
+    doc["optimizer"]["start"] = args.start
     _write_json(out / "fit.json", doc)
     if not args.no_plots:
         (out / "plots").mkdir(exist_ok=True)

@@ -52,3 +52,34 @@ def test_exponential_discharge_recovers_the_exhaust_area(u, k):
     t, p = _vessel_run(c, u, 7e5)
     A = exponential_discharge_area(t, p, 4e-4 + float(c.vessel.dead_volume), c)
     assert A == pytest.approx(float(c.valve.A_exhaust.A_eff[k]), rel=0.03)
+
+
+def test_per_test_flow_function_fit_recovers_the_tested_entries_and_fills_between():
+    """Table 4.2's per-test fit to dP/dt on the bundled (clean-rig) data: A_eff, b and beta
+    of mid and small openings near the truth; classic_valve puts them at their nodes,
+    interpolates between tested nodes and leaves untested paths alone."""
+    from kneeid.classic import classic_valve, flow_function_fit
+
+    rec = read_recording(DEFAULT)
+    truth = thesis_circuit()
+    v = truth.valve
+    for tid, path, k in (("orifice_A_charge_6p0", "A_inlet", 30), ("orifice_A_discharge_4p6", "A_exhaust", 23),
+                         ("orifice_B_discharge_6p0", "B_exhaust", 30)):
+        e = flow_function_fit(rec.tests[tid], truth)
+        tb = getattr(v, path)
+        assert e["u"] == pytest.approx(0.2 * k, abs=0.01)
+        assert e["A_eff"] == pytest.approx(float(tb.A_eff[k]), rel=0.03), tid
+        assert e["b"] == pytest.approx(float(tb.b[k]), abs=0.03), tid
+        assert e["a"] == pytest.approx(float(tb.a[k]), abs=0.01), tid
+        assert e["beta"] == pytest.approx(float(tb.beta[k]), abs=0.1), tid
+    start = perturb(truth, 3)
+    ids = ["orifice_A_charge_6p0", "orifice_A_charge_6p4"]
+    c, rows = classic_valve(start, rec, ids, log=lambda s: None)
+    assert [r["test"] for r in rows] == ids
+    got = np.asarray(c.valve.A_inlet.A_eff)
+    assert got[30] == pytest.approx(rows[0]["A_eff"], rel=1e-12)
+    assert got[32] == pytest.approx(rows[1]["A_eff"], rel=1e-12)
+    assert got[31] == pytest.approx(0.5 * (got[30] + got[32]), rel=1e-9)  # linear between tested nodes
+    assert got[31] == pytest.approx(float(v.A_inlet.A_eff[31]), rel=0.05)
+    np.testing.assert_array_equal(got[33:], np.asarray(start.valve.A_inlet.A_eff)[33:])
+    np.testing.assert_array_equal(np.asarray(c.valve.B_inlet.A_eff), np.asarray(start.valve.B_inlet.A_eff))

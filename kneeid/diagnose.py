@@ -524,7 +524,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             # a small probe stays small (measured on a 30 ms lag: 6 steps from 10 ms -> 5 ms).
             # Magnitudes on a geometric grid from the probe, and the score step's linearised
             # estimate, each with the nuisance parameters re-fitted for a few steps with the
-            # magnitude held; the fit starts from the best.
+            # magnitude held; the fit starts from the best of these and the null (the control
+            # fit: an effect that moves the fit a lot at its probe may still be small).
             n = combo[0]
             cls = LIBRARY[n]
             grid = [(f"probe x {f:g}", _theta_at(cp, {n: {k: np.asarray(cls.null[k], float)
@@ -534,9 +535,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             est = _theta_at(cp, {})
             est[eff_idx] = np.clip(np.asarray(by_name[n]["estimate"]), lo[eff_idx], hi[eff_idx])
             grid.append(("score estimate", est))
+            grid.insert(0, ("null", _theta_at(cp, {})))  # the control fit itself: no held steps needed
             for label, th_g in grid:
                 th_g = np.clip(th_g, lo, hi)
-                if profile_steps > 0:
+                if profile_steps > 0 and label != "null":
                     th_g, st_g, _, _, _ = tr.run(th_g, st_c, tuple(combo), profile_steps, lambda s: None, hold=eff_idx)
                 else:
                     st_g = st_c

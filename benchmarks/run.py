@@ -332,6 +332,8 @@ def bench_coldstart():
 
 def markdown(rep):
     L = ["# kneeid benchmarks", "", f"Machine: {rep['machine']}; {rep['date']}.", ""]
+    if rep.get("dates"):
+        L += ["Sections measured: " + ", ".join(f"{k} {v}" for k, v in rep["dates"].items()) + ".", ""]
     if "scipy" in rep:
         s = rep["scipy"]
         sp = f"{s['speedup']:.1f}x" if s["speedup"] else f">= {s['speedup_lower_bound']:.1f}x (SciPy never reached kneeid's loss)"
@@ -375,20 +377,24 @@ def main():
     a = ap.parse_args()
     import platform
 
-    rep = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, "
-                      f"{jax.devices()[0].platform}", "date": time.strftime("%Y-%m-%d %H:%M")}
+    out = Path(a.out)
+    # Sections not rerun are kept from the last report (each carries its own date).
+    prev = out / "report.json"
+    rep = json.loads(prev.read_text()) if prev.exists() else {}
+    rep.update({"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, "
+                           f"{jax.devices()[0].platform}", "date": time.strftime("%Y-%m-%d %H:%M")})
     fns = {"rtf": bench_rtf, "gradient": bench_gradient, "batching": lambda: bench_batching(a.quick),
            "coldstart": bench_coldstart, "scipy": lambda: bench_scipy(a.quick, a.scipy_budget)}
     for k in a.only:
         print(f"benchmark {k} ...", flush=True)
         rep[k] = fns[k]()
+        rep.setdefault("dates", {})[k] = time.strftime("%Y-%m-%d %H:%M")
         print(json.dumps(rep[k], indent=1), flush=True)
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    for name, text in (("report.json", json.dumps(rep, indent=1)), ("report.md", markdown(rep))):
-        tmp = out / (name + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(out / name)
+        out.mkdir(parents=True, exist_ok=True)  # written after every section: partial results are kept
+        for name, text in (("report.json", json.dumps(rep, indent=1)), ("report.md", markdown(rep))):
+            tmp = out / (name + ".tmp")
+            tmp.write_text(text)
+            tmp.replace(out / name)
     print(f"wrote {out / 'report.md'}")
 
 

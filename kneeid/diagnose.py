@@ -551,13 +551,23 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             best = min(ok, key=lambda p: p["loss"]) if ok else {"theta": grid[0][1], "states": st_c}
             th0, st0 = best["theta"], best["states"]
         else:
-            # A pair starts from its members' own fits: the first's nuisance parameters and
-            # each member's fitted magnitude.
-            th0 = _transfer(fits[combo[:1]]["theta"], fits[combo[:1]]["problem"].names, cp.names, _theta_at(cp, {}))
-            for n in combo:
-                src = fits[(n,)]
-                th0[cp.effect_slices[n]] = np.asarray(src["theta"])[src["problem"].effect_slices[n]]
-            st0 = fits[combo[:1]]["states"]
+            # A pair starts from its members' own fits: one member's fit (nuisance parameters
+            # and magnitude) with the other at its null or at its own fitted magnitude,
+            # whichever start fits best (fitted alone, each may have absorbed part of the other).
+            starts = []
+            for lead in combo:
+                src = fits[(lead,)]
+                base = _transfer(src["theta"], src["problem"].names, cp.names, _theta_at(cp, {}))
+                starts.append((base, src["states"]))
+                both = base.copy()
+                for n in combo:
+                    if n != lead:
+                        o = fits[(n,)]
+                        both[cp.effect_slices[n]] = np.asarray(o["theta"])[o["problem"].effect_slices[n]]
+                starts.append((both, src["states"]))
+            losses = [tr.loss(th_s, st_s, tuple(combo)) for th_s, st_s in starts]
+            k_best = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.nan)))
+            th0, st0 = starts[k_best]
         th, st, hist_c, it_c, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: None)
         L = tr.loss(th, st, tuple(combo))
         held_fitter = _Fitter(cp, rec, held, sigmas, window, pin_globals=True) if held else None

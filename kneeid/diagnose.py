@@ -283,6 +283,25 @@ def _transfer(theta_src, names_src, names_dst, theta_dst) -> np.ndarray:
     return out
 
 
+def _pair_starts(combo, fits: dict, cp: _Problem, theta_null: np.ndarray) -> list:
+    """Starts (theta, window states) of a combination's fit from its members' single fits
+    (``fits[(name,)]`` with "theta", "states" and "problem"): for each member, its own fit
+    (nuisance parameters and magnitude) with the others at their null (``theta_null``), and
+    the same with the others at their own fitted magnitudes."""
+    starts = []
+    for lead in combo:
+        src = fits[(lead,)]
+        base = _transfer(src["theta"], src["problem"].names, cp.names, theta_null)
+        starts.append((base, src["states"]))
+        both = base.copy()
+        for n in combo:
+            if n != lead:
+                o = fits[(n,)]
+                both[cp.effect_slices[n]] = np.asarray(o["theta"])[o["problem"].effect_slices[n]]
+        starts.append((both, src["states"]))
+    return starts
+
+
 def _chi2_sf(x, k):
     """Upper tail of the chi-square distribution with k degrees of freedom."""
     from jax.scipy.special import gammaincc
@@ -554,17 +573,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             # A pair starts from its members' own fits: one member's fit (nuisance parameters
             # and magnitude) with the other at its null or at its own fitted magnitude,
             # whichever start fits best (fitted alone, each may have absorbed part of the other).
-            starts = []
-            for lead in combo:
-                src = fits[(lead,)]
-                base = _transfer(src["theta"], src["problem"].names, cp.names, _theta_at(cp, {}))
-                starts.append((base, src["states"]))
-                both = base.copy()
-                for n in combo:
-                    if n != lead:
-                        o = fits[(n,)]
-                        both[cp.effect_slices[n]] = np.asarray(o["theta"])[o["problem"].effect_slices[n]]
-                starts.append((both, src["states"]))
+            starts = _pair_starts(combo, fits, cp, _theta_at(cp, {}))
             losses = [tr.loss(th_s, st_s, tuple(combo)) for th_s, st_s in starts]
             k_best = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.nan)))
             th0, st0 = starts[k_best]

@@ -147,3 +147,19 @@ def test_held_entries_stay_at_their_start_and_the_rest_is_refitted():
     # _transfer copies by name and leaves the rest.
     out = _transfer(np.array([1.0, 2.0]), ["a", "b"], ["b", "c"], np.array([7.0, 8.0]))
     assert out.tolist() == [2.0, 8.0]
+
+
+def test_pair_starts_combine_the_members_fits_by_name():
+    from types import SimpleNamespace
+
+    from kneeid.diagnose import _pair_starts
+
+    # Single fits: nuisance "g" plus their own effect; the pair problem has g, e1, e2.
+    f1 = {"theta": np.array([1.0, 0.3]), "states": {"w": 1.0},
+          "problem": SimpleNamespace(names=["g", "e1"], effect_slices={"e1": np.array([1])})}
+    f2 = {"theta": np.array([2.0, 0.7]), "states": {"w": 2.0},
+          "problem": SimpleNamespace(names=["g", "e2"], effect_slices={"e2": np.array([1])})}
+    cp = SimpleNamespace(names=["g", "e1", "e2"], effect_slices={"e1": np.array([1]), "e2": np.array([2])})
+    starts = _pair_starts(("e1", "e2"), {("e1",): f1, ("e2",): f2}, cp, np.array([0.0, 0.0, 0.0]))
+    got = [(th.tolist(), st["w"]) for th, st in starts]
+    assert got == [([1.0, 0.3, 0.0], 1.0), ([1.0, 0.3, 0.7], 1.0), ([2.0, 0.0, 0.7], 2.0), ([2.0, 0.3, 0.7], 2.0)]

@@ -32,8 +32,9 @@ import numpy as np  # noqa: E402
 
 from kneeid import make_inputs, thesis_circuit  # noqa: E402
 from kneeid.batch import inputs_from_test, stack  # noqa: E402
+from kneeid.classic import _psi_extended  # noqa: E402
 from kneeid.fit import Parametrisation, fit, make_windows  # noqa: E402
-from kneeid.gas import P_ATM, PSI_CHOKED, R_AIR, T_REF  # noqa: E402
+from kneeid.gas import P_ATM, R_AIR, T_REF  # noqa: E402
 from kneeid.protocols import command, dynamic_protocols  # noqa: E402
 from kneeid.recording import read_recording  # noqa: E402
 
@@ -73,10 +74,7 @@ class NumpyVessel:
         self.V = float(inp.volume) + float(circuit.vessel.dead_volume)
         self.p0 = float(inp.initial[0])
 
-    @staticmethod
-    def _psi(r, b, a, beta):
-        s = np.clip((r - b) / max(a - b, 1e-9), 0.0, 1.0)
-        return np.where(r >= a, 0.0, PSI_CHOKED * (1.0 - s**2) ** beta)
+    _psi = staticmethod(_psi_extended)
 
     def _flow(self, tab, u, pu, pd, area_scale):
         u = u - self.shift

@@ -235,7 +235,7 @@ def bench_gradient():
     rec = read_recording(DATA)
     truth = thesis_circuit()
     from kneeid.circuit import SolverSettings
-    from kneeid.fit import _sigmas, residual_function
+    from kneeid.fit import FIT_SETTINGS, SparseLM, _sigmas, residual_function
 
     out = {}
     for label, ids, window in (("vessel, 8 tests", [t for t in rec.tests if rec.tests[t].configuration == "vessel"][:8], None),
@@ -250,7 +250,14 @@ def bench_gradient():
         vg = jax.jit(jax.value_and_grad(lambda x: 0.5 * jnp.sum(r_rev(x) ** 2)))
         t_f = _timeit(lambda: jax.block_until_ready(loss(th)))
         t_g = _timeit(lambda: jax.block_until_ready(vg(th)))
+        # What kneeid's fits use: each window's Jacobian block over the parameters it depends
+        # on, from the forward sensitivity equations (SparseLM.normal_equations: loss, gradient
+        # J^T r and Gauss-Newton matrix J^T J), against the same object's loss alone.
+        lm = SparseLM(param, truth, batches, sig, FIT_SETTINGS, window_states=False, table_prior=None, huber=None)
+        t_lf = _timeit(lambda: lm.loss(th))
+        t_ne = _timeit(lambda: lm.normal_equations(th))
         out[label] = {"parameters": int(th.shape[0]), "loss_s": t_f, "value_and_grad_s": t_g, "ratio": t_g / t_f,
+                      "sensitivity_loss_s": t_lf, "sensitivity_value_grad_gn_s": t_ne, "sensitivity_ratio": t_ne / t_lf,
                       "target": "<= 5x"}
     return out
 
@@ -275,7 +282,7 @@ def bench_batching(quick=False):
     return {"rows": rows, "test": "vessel, 1 s of the 2 Hz sine, random amplitude and start", "target": "ratio <= 1"}
 
 
-def bench_rtf():
+def bench_rtf(n_batch=64):
     truth = thesis_circuit()
     protos = {p.test_id: p for p in dynamic_protocols()}
     out = {}
@@ -288,8 +295,18 @@ def bench_rtf():
                           volume=4e-4)
         f = jax.jit(lambda i, conf=conf: truth.simulate(conf, i))
         run = _timeit(lambda: jax.block_until_ready(f(inp).signals))
+        # Throughput: N variants of the test (command amplitude x U(0.8, 1.2)) in one vmapped
+        # call, simulated seconds per wall second.
+        rng = np.random.default_rng(0)
+        variants = [make_inputs(t, command({**p.signal, "amplitude": float(p.signal["amplitude"] * k)}, th), th,
+                                np.full(t.shape, 7e5), initial=p.initial, channel=0, volume=4e-4)
+                    for k in rng.uniform(0.8, 1.2, n_batch)]
+        batch, _ = stack(variants)
+        fb = jax.jit(jax.vmap(lambda i, conf=conf: truth.simulate(conf, i).signals))
+        run_b = _timeit(lambda: jax.block_until_ready(fb(batch)), repeats=2)
         out[conf] = {"simulated_s": p.duration, "run_s": run, "real_time_factor": p.duration / run,
-                     "steps": int(f(inp).num_steps), "target": ">= 1000"}
+                     "steps": int(f(inp).num_steps), "batch": n_batch, "batched_run_s": run_b,
+                     "batched_real_time_factor": n_batch * p.duration / run_b, "target": ">= 1000"}
     t = np.arange(0, 10.0, 1e-3)
     inp = make_inputs(t, np.array([5.0]), np.array([0.0]), np.full(t.shape, 7e5), x_drive=0.05 * np.sin(2 * np.pi * 0.5 * t),
                       p_A_drive=np.full(t.shape, 5e5), p_B_drive=np.full(t.shape, P_ATM), piston_area=4.9e-4)
@@ -344,9 +361,16 @@ def markdown(rep):
               + (f"; with kneeid's code already compiled ({s['kneeid']['seconds_compiled']:.1f} s) "
                  f"{s['speedup_compiled']:.1f}x." if s.get("speedup_compiled") else "."), ""]
     if "gradient" in rep:
-        L += ["## Value-and-gradient over loss", "", "| problem | parameters | loss (s) | value+grad (s) | ratio (target <= 5) |", "|---|---|---|---|---|"]
+        L += ["## Value-and-gradient over loss", "",
+              "Reverse mode: `jax.value_and_grad` through diffrax (RecursiveCheckpointAdjoint) over the jitted loss. "
+              "Sensitivities: what the fits use, `SparseLM.normal_equations` (loss, gradient and Gauss-Newton matrix from "
+              "each window's forward sensitivities over the parameters it depends on) over `SparseLM.loss`.", "",
+              "| problem | parameters | loss (s) | value+grad, reverse (s) | ratio | loss (s) | value+grad+J^T J, sensitivities (s) | ratio | target |",
+              "|---|---|---|---|---|---|---|---|---|"]
         for k, v in rep["gradient"].items():
-            L.append(f"| {k} | {v['parameters']} | {v['loss_s']:.3f} | {v['value_and_grad_s']:.3f} | {v['ratio']:.2f} |")
+            sens = (f"{v['sensitivity_loss_s']:.3f} | {v['sensitivity_value_grad_gn_s']:.3f} | {v['sensitivity_ratio']:.2f}"
+                    if "sensitivity_ratio" in v else " | | ")
+            L.append(f"| {k} | {v['parameters']} | {v['loss_s']:.3f} | {v['value_and_grad_s']:.3f} | {v['ratio']:.2f} | {sens} | <= 5 |")
         L.append("")
     if "batching" in rep:
         L += ["## Batching", "", f"{rep['batching']['test']}.", "", "| N | batched per test (ms) | single per test (ms) | ratio (target <= 1) |", "|---|---|---|---|"]
@@ -354,9 +378,12 @@ def markdown(rep):
             L.append(f"| {r['N']} | {1e3 * r['batched_per_test_s']:.2f} | {1e3 * r['single_per_test_s']:.2f} | {r['ratio_batched_over_single']:.2f} |")
         L.append("")
     if "rtf" in rep:
-        L += ["## Real-time factor (one CPU core per simulation)", "", "| configuration | simulated (s) | run (s) | RTF (target >= 1000) |", "|---|---|---|---|"]
+        L += ["## Real-time factor", "", "One test per call, and N variants of it in one vmapped call (simulated seconds per wall second).", "",
+              "| configuration | simulated (s) | steps | run (s) | RTF (target >= 1000) | batched N | batched run (s) | batched RTF |",
+              "|---|---|---|---|---|---|---|---|"]
         for k, v in rep["rtf"].items():
-            L.append(f"| {k} | {v['simulated_s']:.1f} | {v['run_s']:.4f} | {v['real_time_factor']:.0f} |")
+            b = (f"{v['batch']} | {v['batched_run_s']:.3f} | {v['batched_real_time_factor']:.0f}" if "batch" in v else " | | ")
+            L.append(f"| {k} | {v['simulated_s']:.1f} | {v.get('steps', '')} | {v['run_s']:.4f} | {v['real_time_factor']:.0f} | {b} |")
         L.append("")
     if "coldstart" in rep:
         L += ["## Cold start", "", "| case | compile + first run (s) | run (s) | ratio |", "|---|---|---|---|"]
@@ -381,7 +408,7 @@ def main():
     rep = json.loads(prev.read_text()) if prev.exists() else {}
     rep.update({"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, "
                            f"{jax.devices()[0].platform}", "date": time.strftime("%Y-%m-%d %H:%M")})
-    fns = {"rtf": bench_rtf, "gradient": bench_gradient, "batching": lambda: bench_batching(a.quick),
+    fns = {"rtf": lambda: bench_rtf(16 if a.quick else 64), "gradient": bench_gradient, "batching": lambda: bench_batching(a.quick),
            "coldstart": bench_coldstart, "scipy": lambda: bench_scipy(a.quick, a.scipy_budget)}
     for k in a.only:
         print(f"benchmark {k} ...", flush=True)

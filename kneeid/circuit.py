@@ -99,9 +99,11 @@ def make_inputs(t, u_hold, t_hold, p_supply=None, *, channel=0, volume=0.0, init
 
 
 class SolverSettings(eqx.Module):
-    """Integration settings: ``solver`` ("tsit5" or "dopri5"; diffrax's implicit Kvaerno
-    solvers are not offered: their VeryChord root finder reports divergence on this circuit's
-    steps, see the issue notes), tolerances on the
+    """Integration settings: ``solver`` (explicit "tsit5" or "dopri5"; L-stable SDIRK
+    "kvaerno3" or "kvaerno5", diffrax's Kvaerno methods with their VeryChord root finder,
+    whose steps are not held at an explicit method's stability limit by the stiff
+    friction zone |v| < epsilon of the free rod; a step whose Newton iteration diverges is
+    rejected and retried smaller), tolerances on the
     scaled state (pressures in bar, x in cm, v in dm/s), first step, step budget, how
     derivatives through :meth:`Circuit.simulate` are taken (``adjoint``) and the tolerance of
     the forward sensitivities of :func:`simulate_sensitivities` relative to the state's."""
@@ -112,16 +114,25 @@ class SolverSettings(eqx.Module):
     dt0: float = eqx.field(static=True, default=1e-5)
     max_steps: int = eqx.field(static=True, default=100_000)
     adjoint: str = eqx.field(static=True, default="recursive")
+    #: Checkpoints of the reverse-mode ("recursive") adjoint: the forward pass stores this
+    #: many solver states and recomputes the steps between them in the backward pass. None:
+    #: diffrax's default, about sqrt(2 max_steps) (447), so a solve of a few thousand steps
+    #: is recomputed several times over; a value at or above the solve's step count stores
+    #: every step (memory: one solver state, a few kB, per checkpoint and test).
+    checkpoints: int | None = eqx.field(static=True, default=None)
     #: Tolerances of the forward sensitivities (:func:`simulate_sensitivities`) as a multiple
     #: of the state's.
     sensitivity_tolerance: float = eqx.field(static=True, default=1e3)
 
     def make_adjoint(self):
         """"recursive" (reverse mode, checkpointed) or "forward" (forward-mode Jacobians)."""
-        return diffrax.ForwardMode() if self.adjoint == "forward" else diffrax.RecursiveCheckpointAdjoint()
+        if self.adjoint == "forward":
+            return diffrax.ForwardMode()
+        return diffrax.RecursiveCheckpointAdjoint(checkpoints=self.checkpoints)
 
     def make_solver(self):
-        solvers = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5}
+        solvers = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "kvaerno3": diffrax.Kvaerno3,
+                   "kvaerno5": diffrax.Kvaerno5}
         if self.solver not in solvers:
             raise ValueError(f"unknown solver {self.solver!r}; choose from {sorted(solvers)}")
         return solvers[self.solver]()
@@ -335,7 +346,7 @@ class Circuit(eqx.Module):
         if configuration not in CONFIGURATIONS:
             raise ValueError(f"unknown configuration {configuration!r}; expected one of {CONFIGURATIONS}")
         if configuration == "cylinder_driven":
-            return self._driven(inputs)
+            return self._driven(inputs, settings)
         scale = self._scale(configuration)
         aux = self.prepare(inputs)
 
@@ -365,10 +376,10 @@ class Circuit(eqx.Module):
             signals = e.observe(inputs.t, signals)
         return signals
 
-    def _driven(self, inputs: TestInputs) -> Simulation:
+    def _driven(self, inputs: TestInputs, settings: SolverSettings = SolverSettings()) -> Simulation:
         """Externally driven piston: rod force F = F_p - F_f(v) - m a (Eq 4.2-4.3), with v and a
         from the measured position. Friction states (and the effects' states), if any, are
-        integrated along v(t)."""
+        integrated along v(t) (Kvaerno5, differentiated as ``settings.adjoint`` says)."""
         t, x = inputs.t, inputs.x_drive
         v = jnp.gradient(x, t)
         acc = jnp.gradient(v, t)
@@ -411,7 +422,7 @@ class Circuit(eqx.Module):
             sol = diffrax.diffeqsolve(diffrax.ODETerm(field), diffrax.Kvaerno5(), t[0], t[-1], 1e-4,
                                       z0, saveat=diffrax.SaveAt(ts=t),
                                       stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-9),
-                                      max_steps=100_000, throw=False)
+                                      max_steps=100_000, throw=False, adjoint=settings.make_adjoint())
             z, result, steps = sol.ys, sol.result._value, sol.stats["num_accepted_steps"]
         f_f = jax.vmap(force)(v, z, x, inputs.p_A_drive, inputs.p_B_drive)
         signals = {"F": f_p - f_f - inputs.driven_mass * acc}

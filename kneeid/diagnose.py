@@ -257,7 +257,7 @@ class _Fitter:
         """``max_steps`` LM iterations from ``theta`` and window ``states`` with the candidates
         ``free`` trained; ``hold``: further entries of theta held at their start values."""
         lm = self.lm(free)
-        lm.theta0 = np.concatenate([np.asarray(theta), np.zeros(lm.L)])  # pins hold the start values
+        lm.set_start(theta)  # pins hold the start values
         full = self.full(theta, states, free)
         Q = lm.Q
         if hold is not None and len(hold):

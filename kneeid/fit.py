@@ -416,7 +416,8 @@ def _batched_simulator(conf: str, settings: SolverSettings):
     """One jitted, vmapped simulator per configuration and solver settings, kept for the
     process: the circuit is an argument, not a constant, so new parameters (every stage of a
     fit, every model of a comparison) reuse the compiled code for batches of equal shape."""
-    key = (conf, settings.solver, settings.rtol, settings.atol, settings.dt0, settings.max_steps, settings.adjoint)
+    key = (conf, settings.solver, settings.rtol, settings.atol, settings.dt0, settings.max_steps, settings.adjoint,
+           settings.checkpoints)
     if key not in _SIMULATORS:
         _SIMULATORS[key] = jax.jit(jax.vmap(lambda c, i: c.simulate(conf, i, settings), in_axes=(None, 0)))
     return _SIMULATORS[key]
@@ -499,7 +500,7 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
         "cylinder.dead_volumes"), *, window: float | None = 1.0, residual_rate: float = 100.0,
         max_steps: int = 30, chunk: int = 5, optimizer: str = "sparse-lm", settings: SolverSettings | None = None,
         checkpoint: Path | None = None, log=print, learning_rate: float = 0.02,
-        window_states: bool = True, window_init: dict | None = None, table_prior: bool = True) -> FitResult:
+        window_states: bool = True, window_init: dict | None = None, table_prior: str | bool = "start") -> FitResult:
     """Fit the ``groups`` of ``base`` to the tests ``test_ids`` of ``rec`` all at once.
 
     ``optimizer``: "lm" (optimistix Levenberg-Marquardt, forward-mode Jacobian) or "adam"
@@ -508,8 +509,12 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
     An existing checkpoint for the same parameter names is resumed. With ``window_states``
     (sparse-lm) each window's initial state is re-estimated along with the parameters.
     ``window_init`` (name -> value, e.g. ``FitResult.window_states`` of an earlier stage on
-    the same windows) starts them where they were. Standard errors come from the Gauss-Newton
-    curvature, conditional on the window states."""
+    the same windows) starts them where they were. ``table_prior`` (sparse-lm): "start"
+    puts the table smoothness prior on the correction to the start tables (a trusted start,
+    e.g. the thesis's tables, is kept where the data say nothing), "table" on the tables
+    themselves (a start of unknown quality: entries no test visits are interpolated from their
+    neighbours), None (or False) none. Standard errors come from the Gauss-Newton curvature,
+    conditional on the window states."""
     import optax
     import optimistix as optx
 
@@ -731,7 +736,7 @@ class SparseLM:
     decreases; lambda follows Nielsen's gain-ratio rule."""
 
     def __init__(self, param: Parametrisation, base: Circuit, batches: list[WindowBatch], sigmas: dict,
-                 settings: SolverSettings, window_states: bool = True, table_prior: bool = True,
+                 settings: SolverSettings, window_states: bool = True, table_prior: str | bool = "start",
                  pin: np.ndarray | None = None, huber: float | None = HUBER):
         self.param, self.base, self.batches = param, base, batches
         self.huber = huber
@@ -766,14 +771,25 @@ class SparseLM:
         #: keeps multiple shooting from explaining a poor model with absurd initial states.
         self.prior_w = (_STATE_SCALE[[_state_index(n) for n in self.local_names]]
                         / np.asarray(prior_sd, float)) ** 2 if self.L else np.zeros(0)
+        table_prior = "start" if table_prior is True else (table_prior or None)
+        if table_prior not in ("start", "table", None):
+            raise ValueError(f"table_prior must be 'start', 'table' or None, not {table_prior!r}")
+        self.table_prior = table_prior
         self.Q = param.smoothness_matrix() if table_prior else np.zeros((self.P, self.P))
         if pin is not None:
             # Precision (theta units) holding entries at their start value: how the diagnosis
             # trains one candidate of a circuit that carries all of them, without recompiling.
             self.Q = self.Q + np.diag(np.asarray(pin, float))
-        #: The prior is on the smoothness of the correction to the start tables, so a good start
-        #: (the thesis tables) is kept where the data say nothing.
         self.theta0 = np.concatenate([np.asarray(param.pack(base)), np.zeros(self.L)])
+        #: Centre of the table smoothness prior: the start ("start": the prior is on the
+        #: smoothness of the correction to the start tables) or zero ("table": on the
+        #: tables themselves; theta is affine in log A_eff, b, a and beta, so a second
+        #: difference of theta is one of the physical table up to scale). Pin priors (a held
+        #: magnitude) are always centred on the start.
+        self._smooth = (np.diag(param.smoothness_matrix()) > 0) if table_prior == "table" else np.zeros(self.P, bool)
+        if pin is not None and np.any(self._smooth & (np.asarray(pin) > 0)):
+            raise ValueError("a pin prior cannot hold a table entry under table_prior='table'")
+        self.set_start(self.theta0[:self.P])
         dummy = self.P + self.L
         self.fns = []
         for b, rows in zip(batches, locals_):
@@ -794,6 +810,11 @@ class SparseLM:
         self.active = [np.ones(len(b.window_ids), bool) for b in batches]
         self.failures: list[dict] = []
 
+    def set_start(self, theta) -> None:
+        """Centre the pin priors (and a "start" table prior) on ``theta`` (P entries)."""
+        self.theta0 = np.concatenate([np.asarray(theta, float)[:self.P], np.zeros(self.L)])
+        self.prior_centre = np.where(self._smooth, 0.0, self.theta0[:self.P])
+
     def _drop_failed(self, k, bad, codes):
         import diffrax
 
@@ -807,11 +828,12 @@ class SparseLM:
 
     def fill_from_prior(self, theta, A_data):
         """Set the entries the data do not inform (no curvature in ``A_data``) to the
-        minimiser of the smoothness prior given the others: with corrections d = theta -
-        theta_start, Q_uu d_u = -Q_ud d_d (the start table plus a log-linear interpolation of
-        the neighbours' corrections). The optimiser leaves them unconverged, since they hardly
-        change the loss."""
-        th = np.asarray(theta).copy() - self.theta0
+        minimiser of the smoothness prior given the others: with d = theta - centre,
+        Q_uu d_u = -Q_ud d_d ("start": the start table plus a log-linear interpolation of the
+        neighbours' corrections; "table": a log-linear interpolation of the neighbours
+        themselves). The optimiser leaves them unconverged, since they hardly change the loss."""
+        centre = np.concatenate([self.prior_centre, np.zeros(self.L)])
+        th = np.asarray(theta).copy() - centre
         d = np.diag(A_data)[:self.P]
         und = (d <= 1e-14 * max(d.max(initial=0.0), 1e-300)) & (np.diag(self.Q) > 0)
         if not und.any():
@@ -820,14 +842,14 @@ class SparseLM:
         rhs = -self.Q[np.ix_(und, ~und)] @ th[:self.P][~und]
         sol = np.linalg.lstsq(Quu, rhs, rcond=None)[0]
         th[:self.P][und] = sol
-        th = th + self.theta0
+        th = th + centre
         th[:self.P] = np.clip(th[:self.P], self.lower, self.upper)
         return jnp.asarray(th)
 
     def _prior(self, theta) -> float:
         th = np.asarray(theta)
         loc = th[self.P:self.P + self.L]
-        glob = th[:self.P] - self.theta0[:self.P]
+        glob = th[:self.P] - self.prior_centre
         return 0.5 * float(np.sum(self.prior_w * loc**2)) + 0.5 * float(glob @ self.Q @ glob)
 
     def loss(self, theta) -> float:
@@ -861,7 +883,7 @@ class SparseLM:
             jtj[loc, loc] += np.diag(self.prior_w)
             jtr[loc] += self.prior_w * np.asarray(theta)[loc]
             jtj[:self.P, :self.P] += self.Q
-            jtr[:self.P] += self.Q @ (np.asarray(theta)[:self.P] - self.theta0[:self.P])
+            jtr[:self.P] += self.Q @ (np.asarray(theta)[:self.P] - self.prior_centre)
         for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
             r, J, codes = jac(te, self.base, self.sig, b.inputs, tg, mask, index, local)
             if te_r is not None:
@@ -1098,6 +1120,11 @@ def run_fit_cli(args):
     circuit = thesis_circuit(args.flow_function, args.discharge)
     if args.start.startswith("perturbed"):
         circuit = perturb(circuit, int(args.start.split(":")[1]) if ":" in args.start else 0)
+    # A start of unknown quality (perturbed) is not a prior: undetermined table entries are
+    # then interpolated from the tables' determined neighbours, not from the start's corrections.
+    table_prior = getattr(args, "table_prior", "auto")
+    if table_prior == "auto":
+        table_prior = "start" if args.start == "thesis" else "table"
     extra_groups = ()
     if not args.no_sensor_offsets:
         # Every transducer of a rig carries a bias of a few hundred Pa (mN, um) that no
@@ -1131,7 +1158,7 @@ def run_fit_cli(args):
         res = fit(circuit, rec, ids, groups, window=args.window,
                   max_steps=args.max_steps if stage != "joint" else max(1, args.max_steps // 3),
                   checkpoint=out / f"checkpoint_{stage}.npz", log=log, window_init=states,
-                  table_prior=(stage == "orifice"))
+                  table_prior=table_prior if stage == "orifice" else None)
         circuit = res.circuit
         states.update(res.window_states)
         trained |= set(groups)
@@ -1141,7 +1168,7 @@ def run_fit_cli(args):
                            "standard_errors": dict(zip(res.names, (res.stderr.tolist() if res.stderr is not None else [])))})
         if res.undetermined:
             log(f"  warning: {len(res.undetermined)} parameters are not determined by these tests "
-                f"({'filled from neighbouring table entries' if stage == 'orifice' else 'held at their start values'}"
+                f"({('filled from neighbouring entries of the table' if table_prior == 'table' else 'filled from the start table and its neighbours corrections') if stage == 'orifice' else 'held at their start values'}"
                 f"), e.g. {', '.join(res.undetermined[:4])}")
     log("simulating every test with the fitted parameters")
     sims = simulate_tests(circuit, rec, [t for t in rec.tests if rec.tests[t].configuration != "cylinder_driven"], log=log)
@@ -1151,6 +1178,7 @@ def run_fit_cli(args):
     doc = fit_json(rec, circuit, stages_run, m, trained)
     doc["split"] = {"train": train, "heldout": held}
     doc["optimizer"]["start"] = args.start
+    doc["optimizer"]["table_prior"] = table_prior
     _write_json(out / "fit.json", doc)
     if not args.no_plots:
         (out / "plots").mkdir(exist_ok=True)

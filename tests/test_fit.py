@@ -103,6 +103,28 @@ def test_joint_fit_recovers_perturbed_orifice_areas(vessel_rec, tmp_path):
     assert (tmp_path / "ck.npz").exists()
 
 
+def test_table_prior_on_the_tables_interpolates_unvisited_entries_from_their_neighbours(vessel_rec):
+    # A start of unknown quality: A_inlet scattered entry by entry. With the prior on the
+    # table itself ("table"), an entry no test visits is the log-linear interpolation of its
+    # fitted neighbours; with the prior on the correction ("start") it keeps the start's scatter.
+    truth = thesis_circuit()
+    a = np.asarray(truth.valve.A_inlet.A_eff)
+    scatter = np.random.default_rng(3).uniform(0.6, 1.4, a.shape)
+    start = eqx.tree_at(lambda c: c.valve.A_inlet.A_eff, truth, jnp.asarray(a * scatter))
+    got = {}
+    for mode in ("table", "start"):
+        res = fit(start, vessel_rec, list(vessel_rec.tests), ("valve.A_eff",), max_steps=8, log=lambda s: None,
+                  table_prior=mode)
+        A = np.asarray(res.circuit.valve.A_inlet.A_eff)
+        assert A[35] == pytest.approx(a[35], rel=0.03) and A[50] == pytest.approx(a[50], rel=0.03), mode
+        got[mode] = A
+    lg = np.log(got["table"])
+    assert lg[45] == pytest.approx(lg[35] + (10 / 15) * (lg[50] - lg[35]), abs=2e-3)
+    lg0 = {k: np.log(got["start"][k] / (a[k] * scatter[k])) for k in (35, 45, 50)}  # the correction, instead
+    assert lg0[45] == pytest.approx(lg0[35] + (10 / 15) * (lg0[50] - lg0[35]), abs=2e-3)
+    assert abs(np.log(got["table"][45] / got["start"][45])) > 0.05
+
+
 def test_fit_resumes_from_checkpoint(vessel_rec, tmp_path):
     start = eqx.tree_at(lambda c: c.valve.A_inlet.A_eff, thesis_circuit(),
                         thesis_circuit().valve.A_inlet.A_eff * 0.8)

@@ -14,6 +14,7 @@ batch with ``jax.vmap``.
 from typing import NamedTuple
 
 import diffrax
+import optimistix as optx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -419,10 +420,14 @@ class Circuit(eqx.Module):
             ctx0 = {"v": v[0], "u": jnp.zeros(())}
             z0 = jnp.concatenate([self.friction.initial_state()]
                                  + [e.initial_state("cylinder_driven", ctx0) for e in effects])
-            sol = diffrax.diffeqsolve(diffrax.ODETerm(field), diffrax.Kvaerno5(), t[0], t[-1], 1e-4,
-                                      z0, saveat=diffrax.SaveAt(ts=t),
-                                      stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-9),
-                                      max_steps=100_000, throw=False, adjoint=settings.make_adjoint())
+            # One L-stable step (Kvaerno5) per sample interval: the drive is known only at the
+            # samples (v is linear between them), and adaptive steps spent most of their
+            # budget rejecting steps at those kinks and at the 0.2 ms lag floor (47 000+
+            # accepted and 88 000 rejected on a 73 s recording, against 7 123 here).
+            root = optx.Newton(rtol=1e-8, atol=1e-10)
+            sol = diffrax.diffeqsolve(diffrax.ODETerm(field), diffrax.Kvaerno5(root_finder=root), t[0], t[-1], None,
+                                      z0, saveat=diffrax.SaveAt(ts=t), stepsize_controller=diffrax.StepTo(ts=t),
+                                      max_steps=t.shape[0], throw=False, adjoint=settings.make_adjoint())
             z, result, steps = sol.ys, sol.result._value, sol.stats["num_accepted_steps"]
         f_f = jax.vmap(force)(v, z, x, inputs.p_A_drive, inputs.p_B_drive)
         signals = {"F": f_p - f_f - inputs.driven_mass * acc}

@@ -168,9 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--flow-function", default="extended")
     f.add_argument("--discharge", default="constant")
     f.add_argument("--start", default="thesis", help="thesis | perturbed:SEED")
-    f.add_argument("--table-prior", default="auto", choices=["auto", "start", "table"],
-                   help="centre of the valve tables' smoothness prior: the start's tables ('start'), the tables' own "
-                        "smoothness ('table'); auto: 'start' from the thesis, 'table' from a perturbed start")
+    f.add_argument("--table-prior", default="start", choices=["start", "table"],
+                   help="valve tables' smoothness prior on the correction to the start tables ('start', default) or, "
+                        "between visited entries, on the tables themselves ('table')")
     f.add_argument("--max-steps", type=int, default=6, help="LM iterations per stage (the joint stage gets a third)")
     f.add_argument("--window", type=float, default=1.0, help="multiple-shooting window length (s)")
     f.add_argument("--no-plots", action="store_true")

@@ -219,18 +219,25 @@ class Parametrisation:
         test visits (they are still reported undetermined)."""
         P = int(self.offsets[-1])
         Q = np.zeros((P, P))
+        for (i, j, k), w in self.smoothness_stencils():
+            d = np.zeros(P)
+            d[i], d[j], d[k] = 1.0, -2.0, 1.0
+            Q += w * np.outer(d, d)
+        return Q
+
+    def smoothness_stencils(self) -> list:
+        """The terms of :meth:`smoothness_matrix`: ((i, j, k), weight) per second difference
+        theta_i - 2 theta_j + theta_k of neighbouring open entries of one table."""
+        out = []
         for lf, off, n in zip(self.leaves, self.offsets[:-1], self.sizes):
             if np.ndim(lf.mask) != 1 or lf.kind not in self._SMOOTH_SD:
                 continue
             entries = np.flatnonzero(lf.mask)
             w = 1.0 / self._SMOOTH_SD[lf.kind] ** 2
             for j in range(1, len(entries) - 1):
-                if entries[j + 1] - entries[j - 1] != 2:
-                    continue
-                d = np.zeros(P)
-                d[off + j - 1], d[off + j], d[off + j + 1] = 1.0, -2.0, 1.0
-                Q += w * np.outer(d, d)
-        return Q
+                if entries[j + 1] - entries[j - 1] == 2:
+                    out.append(((off + j - 1, off + j, off + j + 1), w))
+        return out
 
     def signature(self) -> tuple:
         """Hashable description of the parametrisation (leaves, kinds, scales, masks)."""
@@ -512,8 +519,9 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
     the same windows) starts them where they were. ``table_prior`` (sparse-lm): "start"
     puts the table smoothness prior on the correction to the start tables (a trusted start,
     e.g. the thesis's tables, is kept where the data say nothing), "table" on the tables
-    themselves (a start of unknown quality: entries no test visits are interpolated from their
-    neighbours), None (or False) none. Standard errors come from the Gauss-Newton curvature,
+    themselves between the first and last entry some test visits (a start of unknown quality:
+    an entry between visited ones is interpolated from them; beyond them the correction stays
+    the prior), None (or False) none. Standard errors come from the Gauss-Newton curvature,
     conditional on the window states."""
     import optax
     import optimistix as optx
@@ -781,15 +789,6 @@ class SparseLM:
             # trains one candidate of a circuit that carries all of them, without recompiling.
             self.Q = self.Q + np.diag(np.asarray(pin, float))
         self.theta0 = np.concatenate([np.asarray(param.pack(base)), np.zeros(self.L)])
-        #: Centre of the table smoothness prior: the start ("start": the prior is on the
-        #: smoothness of the correction to the start tables) or zero ("table": on the
-        #: tables themselves; theta is affine in log A_eff, b, a and beta, so a second
-        #: difference of theta is one of the physical table up to scale). Pin priors (a held
-        #: magnitude) are always centred on the start.
-        self._smooth = (np.diag(param.smoothness_matrix()) > 0) if table_prior == "table" else np.zeros(self.P, bool)
-        if pin is not None and np.any(self._smooth & (np.asarray(pin) > 0)):
-            raise ValueError("a pin prior cannot hold a table entry under table_prior='table'")
-        self.set_start(self.theta0[:self.P])
         dummy = self.P + self.L
         self.fns = []
         for b, rows in zip(batches, locals_):
@@ -804,6 +803,26 @@ class SparseLM:
             tg = {k: jnp.asarray(b.targets[k]) for k in names}
             mask = jnp.asarray(b.mask)
             self.fns.append((jac, res, tg, mask, jnp.asarray(b.index), local))
+        #: The prior is 1/2 (theta - theta0)^T Q (theta - theta0) (the smoothness of the
+        #: correction to the start, and the pins) plus, under "table", for each second
+        #: difference lying within the range of entries some window visits, the difference
+        #: between its square on the table itself and on the correction: there the table's own
+        #: smoothness is the prior (theta is affine in log A_eff, b, a, beta), so an unvisited
+        #: entry between visited ones is interpolated from them, not from the start. Beyond
+        #: the visited range the correction stays the prior: extrapolating log A_eff
+        #: log-linearly towards the closed side is no estimate.
+        self._table_stencils = []
+        if table_prior == "table":
+            visited = np.zeros(self.P, bool)
+            for b in batches:
+                ix = np.asarray(b.index).ravel()
+                visited[ix[ix < self.P]] = True
+            for (i, j, k), w in param.smoothness_stencils():
+                lf = np.searchsorted(param.offsets, j, side="right") - 1
+                seg = np.flatnonzero(visited[param.offsets[lf]:param.offsets[lf + 1]]) + param.offsets[lf]
+                if len(seg) and seg.min() <= i and k <= seg.max():
+                    self._table_stencils.append(((i, j, k), w))
+        self.set_start(self.theta0[:self.P])
         #: Windows still in the fit, per batch; a window whose solve fails (diffrax's result
         #: code, or a non-finite residual or Jacobian) at an accepted point is taken out and
         #: reported in :attr:`failures`, and the rest of the fit goes on.
@@ -811,9 +830,15 @@ class SparseLM:
         self.failures: list[dict] = []
 
     def set_start(self, theta) -> None:
-        """Centre the pin priors (and a "start" table prior) on ``theta`` (P entries)."""
+        """Centre the correction and pin priors on ``theta`` (P entries)."""
         self.theta0 = np.concatenate([np.asarray(theta, float)[:self.P], np.zeros(self.L)])
-        self.prior_centre = np.where(self._smooth, 0.0, self.theta0[:self.P])
+        # (d.theta)^2 - (d.(theta - theta0))^2 = 2 (d.theta)(d.theta0) - (d.theta0)^2: linear in theta.
+        self._g_table = np.zeros(self.P)
+        self._k_table = 0.0
+        for (i, j, k), w in self._table_stencils:
+            d0 = self.theta0[i] - 2.0 * self.theta0[j] + self.theta0[k]
+            self._g_table[[i, j, k]] += w * d0 * np.array([1.0, -2.0, 1.0])
+            self._k_table += 0.5 * w * d0**2
 
     def _drop_failed(self, k, bad, codes):
         import diffrax
@@ -832,25 +857,25 @@ class SparseLM:
         Q_uu d_u = -Q_ud d_d ("start": the start table plus a log-linear interpolation of the
         neighbours' corrections; "table": a log-linear interpolation of the neighbours
         themselves). The optimiser leaves them unconverged, since they hardly change the loss."""
-        centre = np.concatenate([self.prior_centre, np.zeros(self.L)])
-        th = np.asarray(theta).copy() - centre
+        th = np.asarray(theta).copy() - self.theta0
         d = np.diag(A_data)[:self.P]
         und = (d <= 1e-14 * max(d.max(initial=0.0), 1e-300)) & (np.diag(self.Q) > 0)
         if not und.any():
             return theta
         Quu = self.Q[np.ix_(und, und)]
-        rhs = -self.Q[np.ix_(und, ~und)] @ th[:self.P][~und]
+        rhs = -self.Q[np.ix_(und, ~und)] @ th[:self.P][~und] - self._g_table[und]
         sol = np.linalg.lstsq(Quu, rhs, rcond=None)[0]
         th[:self.P][und] = sol
-        th = th + centre
+        th = th + self.theta0
         th[:self.P] = np.clip(th[:self.P], self.lower, self.upper)
         return jnp.asarray(th)
 
     def _prior(self, theta) -> float:
         th = np.asarray(theta)
         loc = th[self.P:self.P + self.L]
-        glob = th[:self.P] - self.prior_centre
-        return 0.5 * float(np.sum(self.prior_w * loc**2)) + 0.5 * float(glob @ self.Q @ glob)
+        glob = th[:self.P] - self.theta0[:self.P]
+        return (0.5 * float(np.sum(self.prior_w * loc**2)) + 0.5 * float(glob @ self.Q @ glob)
+                + float(th[:self.P] @ self._g_table) - self._k_table)
 
     def loss(self, theta) -> float:
         """Loss over the active windows (plus the window-state prior); inf if any of them
@@ -883,7 +908,7 @@ class SparseLM:
             jtj[loc, loc] += np.diag(self.prior_w)
             jtr[loc] += self.prior_w * np.asarray(theta)[loc]
             jtj[:self.P, :self.P] += self.Q
-            jtr[:self.P] += self.Q @ (np.asarray(theta)[:self.P] - self.prior_centre)
+            jtr[:self.P] += self.Q @ (np.asarray(theta)[:self.P] - self.theta0[:self.P]) + self._g_table
         for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
             r, J, codes = jac(te, self.base, self.sig, b.inputs, tg, mask, index, local)
             if te_r is not None:
@@ -1120,11 +1145,7 @@ def run_fit_cli(args):
     circuit = thesis_circuit(args.flow_function, args.discharge)
     if args.start.startswith("perturbed"):
         circuit = perturb(circuit, int(args.start.split(":")[1]) if ":" in args.start else 0)
-    # A start of unknown quality (perturbed) is not a prior: undetermined table entries are
-    # then interpolated from the tables' determined neighbours, not from the start's corrections.
-    table_prior = getattr(args, "table_prior", "auto")
-    if table_prior == "auto":
-        table_prior = "start" if args.start == "thesis" else "table"
+    table_prior = getattr(args, "table_prior", "start")
     extra_groups = ()
     if not args.no_sensor_offsets:
         # Every transducer of a rig carries a bias of a few hundred Pa (mN, um) that no

@@ -1189,7 +1189,7 @@ def run_fit_cli(args):
                            "standard_errors": dict(zip(res.names, (res.stderr.tolist() if res.stderr is not None else [])))})
         if res.undetermined:
             log(f"  warning: {len(res.undetermined)} parameters are not determined by these tests "
-                f"({('filled from neighbouring entries of the table' if table_prior == 'table' else 'filled from the start table and its neighbours corrections') if stage == 'orifice' else 'held at their start values'}"
+                f"({('filled from neighbouring entries of the table between visited entries, beyond them from the start and its neighbours corrections' if table_prior == 'table' else 'filled from the start table and its neighbours corrections') if stage == 'orifice' else 'held at their start values'}"
                 f"), e.g. {', '.join(res.undetermined[:4])}")
     log("simulating every test with the fitted parameters")
     sims = simulate_tests(circuit, rec, [t for t in rec.tests if rec.tests[t].configuration != "cylinder_driven"], log=log)

@@ -118,7 +118,7 @@ def test_table_prior_on_the_tables_interpolates_unvisited_entries_from_their_nei
         A = np.asarray(res.circuit.valve.A_inlet.A_eff)
         assert A[35] == pytest.approx(a[35], rel=0.03) and A[50] == pytest.approx(a[50], rel=0.03), mode
         got[mode] = A
-    lg = np.log(got["table"])
+    lg = {k: np.log(got["table"][k]) for k in (35, 45, 50)}
     assert lg[45] == pytest.approx(lg[35] + (10 / 15) * (lg[50] - lg[35]), abs=2e-3)
     lg0 = {k: np.log(got["start"][k] / (a[k] * scatter[k])) for k in (35, 45, 50)}  # the correction, instead
     assert lg0[45] == pytest.approx(lg0[35] + (10 / 15) * (lg0[50] - lg0[35]), abs=2e-3)

@@ -57,7 +57,9 @@ class Parametrisation:
     """Map between a circuit's trained leaves and an unconstrained vector theta."""
 
     def __init__(self, circuit: Circuit, groups=("valve.A_eff", "valve.b", "valve.beta", "friction",
-                                                 "cylinder.dead_volumes")):
+                                                 "cylinder.dead_volumes"), table_entries: dict | None = None):
+        """``table_entries``: leaf name ("valve.A_inlet.b") -> boolean mask over the command
+        grid, restricting that table's trained entries (to the open ones among them)."""
         unknown = set(groups) - set(GROUPS)
         if unknown:
             raise ValueError(f"unknown parameter groups {sorted(unknown)}; choose from {GROUPS}")
@@ -65,15 +67,20 @@ class Parametrisation:
         leaves = []
         v = circuit.valve
         open_ = {p: np.asarray(getattr(v, p).A_eff) > 0 for p in PATHS}
+        table_entries = table_entries or {}
         for p in PATHS:
             if "valve.A_eff" in groups:
-                leaves.append(_Leaf(f"valve.{p}.A_eff", lambda c, p=p: getattr(c.valve, p).A_eff, "log", open_[p], 1e-5))
+                leaves.append(_Leaf(f"valve.{p}.A_eff", lambda c, p=p: getattr(c.valve, p).A_eff, "log",
+                                    open_[p] & table_entries.get(f"valve.{p}.A_eff", True), 1e-5))
             if "valve.b" in groups:
-                leaves.append(_Leaf(f"valve.{p}.b", lambda c, p=p: getattr(c.valve, p).b, "clip_b", open_[p], 0.1))
+                leaves.append(_Leaf(f"valve.{p}.b", lambda c, p=p: getattr(c.valve, p).b, "clip_b",
+                                    open_[p] & table_entries.get(f"valve.{p}.b", True), 0.1))
             if "valve.a" in groups:
-                leaves.append(_Leaf(f"valve.{p}.a", lambda c, p=p: getattr(c.valve, p).a, "clip_a", open_[p], 0.1))
+                leaves.append(_Leaf(f"valve.{p}.a", lambda c, p=p: getattr(c.valve, p).a, "clip_a",
+                                    open_[p] & table_entries.get(f"valve.{p}.a", True), 0.1))
             if "valve.beta" in groups:
-                leaves.append(_Leaf(f"valve.{p}.beta", lambda c, p=p: getattr(c.valve, p).beta, "clip01", open_[p], 0.1))
+                leaves.append(_Leaf(f"valve.{p}.beta", lambda c, p=p: getattr(c.valve, p).beta, "clip01",
+                                    open_[p] & table_entries.get(f"valve.{p}.beta", True), 0.1))
         if "valve.cd" in groups and hasattr(v.cd, "value"):
             leaves.append(_Leaf("valve.Cd", lambda c: c.valve.cd.value, "sigmoid01", np.ones((), bool)))
         if "valve.cracking_pressure" in groups and hasattr(v.flow, "cracking_pressure"):
@@ -107,7 +114,7 @@ class Parametrisation:
                     leaves.append(_Leaf(name, lambda c, i=i, f=fld: getattr(c.effects[i], f), kind,
                                         np.ones(shape, bool), scale))
                     self.effect_configurations[name] = tuple(e.configurations)
-        self.leaves = leaves
+        self.leaves = leaves = [lf for lf in leaves if np.any(lf.mask)]
         self.sizes = [int(np.sum(lf.mask)) for lf in leaves]
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
         self.u_grid = np.asarray(circuit.valve.u_grid)
@@ -507,7 +514,8 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
         "cylinder.dead_volumes"), *, window: float | None = 1.0, residual_rate: float = 100.0,
         max_steps: int = 30, chunk: int = 5, optimizer: str = "sparse-lm", settings: SolverSettings | None = None,
         checkpoint: Path | None = None, log=print, learning_rate: float = 0.02,
-        window_states: bool = True, window_init: dict | None = None, table_prior: str | bool = "start") -> FitResult:
+        window_states: bool = True, window_init: dict | None = None, table_prior: str | bool = "start",
+        table_entries: dict | None = None) -> FitResult:
     """Fit the ``groups`` of ``base`` to the tests ``test_ids`` of ``rec`` all at once.
 
     ``optimizer``: "lm" (optimistix Levenberg-Marquardt, forward-mode Jacobian) or "adam"
@@ -516,7 +524,8 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
     An existing checkpoint for the same parameter names is resumed. With ``window_states``
     (sparse-lm) each window's initial state is re-estimated along with the parameters.
     ``window_init`` (name -> value, e.g. ``FitResult.window_states`` of an earlier stage on
-    the same windows) starts them where they were. ``table_prior`` (sparse-lm): "start"
+    the same windows) starts them where they were. ``table_entries`` restricts the trained
+    entries of tables (:class:`Parametrisation`). ``table_prior`` (sparse-lm): "start"
     puts the table smoothness prior on the correction to the start tables (a trusted start,
     e.g. the thesis's tables, is kept where the data say nothing), "table" on the tables
     themselves between the first and last entry some test visits (a start of unknown quality:
@@ -526,7 +535,7 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
     import optax
     import optimistix as optx
 
-    param = Parametrisation(base, groups)
+    param = Parametrisation(base, groups, table_entries)
     settings = FIT_SETTINGS if settings is None else settings
     settings = dataclasses.replace(settings, adjoint="recursive" if optimizer == "adam" else "forward")
     batches = make_windows(rec, test_ids, window, residual_rate)
@@ -1157,6 +1166,7 @@ def run_fit_cli(args):
     log = lambda s: print(s, flush=True)
     log(f"kneeid fit {args.file}: {len(train)} training tests, {len(held)} held out")
     stages_run, trained, states = [], set(), {}
+    orifice_undetermined = None
     for stage in (args.train or ["orifice", "cylinder", "joint"]):
         groups, confs = STAGES[stage]
         groups = tuple(groups) + extra_groups
@@ -1172,6 +1182,20 @@ def run_fit_cli(args):
             circuit, rep = initial_friction_from_map(circuit, rec, ids, log=log)
             stages_run.append({"stage": "friction_map", "groups": ["friction"], "tests": ids, "iterations": 0,
                                "converged": True, "seconds": 0.0, "report": rep})
+        entries = None
+        if stage == "cylinder" and orifice_undetermined is not None:
+            # The cylinder tests visit table entries no orifice test does (near neutral); their
+            # b, a and beta are trained here, or nothing would: the joint stage does not train a.
+            entries = {}
+            for name in orifice_undetermined:
+                leaf, k = name.split("[")
+                if leaf.rsplit(".", 1)[1] in ("b", "a", "beta"):
+                    entries.setdefault(leaf, np.zeros(len(circuit.valve.u_grid), bool))[int(k.rstrip("]"))] = True
+            kinds = {leaf.rsplit(".", 1)[1] for leaf in entries}
+            groups = groups + tuple(f"valve.{k}" for k in ("b", "a", "beta") if k in kinds)
+            for p in PATHS:
+                for k in ("b", "a", "beta"):
+                    entries.setdefault(f"valve.{p}.{k}", np.zeros(len(circuit.valve.u_grid), bool))
         log(f"stage {stage}: groups {', '.join(groups)} on {len(ids)} tests")
         # The table smoothness prior (and its fill-in of unvisited entries) belongs to the stage
         # that identifies the tables; later stages start from complete tables and must not
@@ -1179,7 +1203,9 @@ def run_fit_cli(args):
         res = fit(circuit, rec, ids, groups, window=args.window,
                   max_steps=args.max_steps if stage != "joint" else max(1, args.max_steps // 3),
                   checkpoint=out / f"checkpoint_{stage}.npz", log=log, window_init=states,
-                  table_prior=table_prior if stage == "orifice" else None)
+                  table_prior=table_prior if stage == "orifice" else None, table_entries=entries)
+        if stage == "orifice":
+            orifice_undetermined = list(res.undetermined)
         circuit = res.circuit
         states.update(res.window_states)
         trained |= set(groups)

@@ -180,3 +180,27 @@ def test_a_failing_solve_is_reported_by_name_and_the_fit_goes_on(vessel_rec):
     assert np.isfinite(res.loss_history[-1]) and res.loss_history[-1] < 0.05 * res.loss_history[0]
     got = float(res.circuit.valve.A_inlet.A_eff[35])
     assert got == pytest.approx(float(truth.valve.A_inlet.A_eff[35]), rel=0.03)
+
+
+def test_table_entries_restrict_the_trained_entries_of_a_table():
+    fit_mod = sys.modules["kneeid.fit"]
+    c = thesis_circuit()
+    n = len(c.valve.u_grid)
+    only = np.zeros(n, bool)
+    only[[22, 27]] = True
+    entries = {"valve.A_exhaust.a": only, "valve.A_inlet.a": np.zeros(n, bool)}
+    param = fit_mod.Parametrisation(c, ("valve.a",), entries)
+    names = param.names()
+    open_ex = np.asarray(c.valve.A_exhaust.A_eff) > 0
+    assert [nm for nm in names if nm.startswith("valve.A_exhaust.a")] == \
+        [f"valve.A_exhaust.a[{k}]" for k in (22, 27) if open_ex[k]]
+    assert not any(nm.startswith("valve.A_inlet.a") for nm in names)  # an empty restriction drops the leaf
+    assert any(nm.startswith("valve.B_inlet.a") for nm in names)      # unrestricted tables keep all open entries
+    th = np.asarray(param.pack(c)).copy()
+    th[0] += 0.5  # the first trained entry moves (a in units of 0.1), nothing else does
+    moved = param.unpack(jnp.asarray(th), c)
+    k = int(names[0].split("[")[1].rstrip("]"))
+    leaf = names[0].split("[")[0].split(".")[1]
+    before, after = np.asarray(getattr(c.valve, leaf).a), np.asarray(getattr(moved.valve, leaf).a)
+    assert after[k] == pytest.approx(min(before[k] + 0.05, 1.0), abs=1e-12)
+    assert np.all(np.delete(after, k) == np.delete(before, k))

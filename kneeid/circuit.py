@@ -104,7 +104,8 @@ class SolverSettings(eqx.Module):
     "kvaerno3" or "kvaerno5", diffrax's Kvaerno methods with their VeryChord root finder,
     whose steps are not held at an explicit method's stability limit by the stiff
     friction zone |v| < epsilon of the free rod; a step whose Newton iteration diverges is
-    rejected and retried smaller), tolerances on the
+    rejected and retried smaller; up to 11x faster than Tsit5 on a single slow free-rod test,
+    5x slower on the 2 Hz sine, and far slower under ``vmap``), tolerances on the
     scaled state (pressures in bar, x in cm, v in dm/s), first step, step budget, how
     derivatives through :meth:`Circuit.simulate` are taken (``adjoint``) and the tolerance of
     the forward sensitivities of :func:`simulate_sensitivities` relative to the state's."""
@@ -117,9 +118,9 @@ class SolverSettings(eqx.Module):
     adjoint: str = eqx.field(static=True, default="recursive")
     #: Checkpoints of the reverse-mode ("recursive") adjoint: the forward pass stores this
     #: many solver states and recomputes the steps between them in the backward pass. None:
-    #: diffrax's default, about sqrt(2 max_steps) (447), so a solve of a few thousand steps
-    #: is recomputed several times over; a value at or above the solve's step count stores
-    #: every step (memory: one solver state, a few kB, per checkpoint and test).
+    #: diffrax's default, about sqrt(2 max_steps) (447). More is not faster here: value and
+    #: gradient of 8 vessel tests cost 9.0x the loss at the default, 11.6x at 4 000 and 17.5x
+    #: at 20 000 (storing the states costs more than recomputing the steps).
     checkpoints: int | None = eqx.field(static=True, default=None)
     #: Tolerances of the forward sensitivities (:func:`simulate_sensitivities`) as a multiple
     #: of the state's.
@@ -380,7 +381,8 @@ class Circuit(eqx.Module):
     def _driven(self, inputs: TestInputs, settings: SolverSettings = SolverSettings()) -> Simulation:
         """Externally driven piston: rod force F = F_p - F_f(v) - m a (Eq 4.2-4.3), with v and a
         from the measured position. Friction states (and the effects' states), if any, are
-        integrated along v(t) (Kvaerno5, differentiated as ``settings.adjoint`` says)."""
+        integrated along v(t), one Kvaerno5 step per sample interval, differentiated as
+        ``settings.adjoint`` says."""
         t, x = inputs.t, inputs.x_drive
         v = jnp.gradient(x, t)
         acc = jnp.gradient(v, t)
@@ -421,9 +423,10 @@ class Circuit(eqx.Module):
             z0 = jnp.concatenate([self.friction.initial_state()]
                                  + [e.initial_state("cylinder_driven", ctx0) for e in effects])
             # One L-stable step (Kvaerno5) per sample interval: the drive is known only at the
-            # samples (v is linear between them), and adaptive steps spent most of their
-            # budget rejecting steps at those kinks and at the 0.2 ms lag floor (47 000+
-            # accepted and 88 000 rejected on a 73 s recording, against 7 123 here).
+            # samples (v is linear between them), and adaptive steps spent their budget at
+            # those kinks and at the 0.2 ms lag floor (73 s Zillen recording, 7 124 samples:
+            # the lag state alone took 80 680 accepted and 88 141 rejected steps; with every
+            # driven candidate at its null the solve ran out at 100 000; here 7 123 steps).
             root = optx.Newton(rtol=1e-8, atol=1e-10)
             sol = diffrax.diffeqsolve(diffrax.ODETerm(field), diffrax.Kvaerno5(root_finder=root), t[0], t[-1], None,
                                       z0, saveat=diffrax.SaveAt(ts=t), stepsize_controller=diffrax.StepTo(ts=t),

@@ -77,7 +77,7 @@ def recovered_vs_truth(effects: dict, finding: dict):
     if not p:
         return None
     if name == "pressure_dependent_friction":
-        return truth["kappa"], p["kappa"]                     # (p/5 bar)^0.8 vs linear in p/5 bar
+        return truth["kappa"], float(np.mean(p["kappa"]))     # symmetric (p/5 bar)^0.8 vs linear, per direction
     if name == "valve_null_offset":
         return truth["offset_V"], p["offset_V"]
     if name == "valve_leakage":

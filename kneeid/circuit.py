@@ -428,10 +428,20 @@ class Circuit(eqx.Module):
             # the lag state alone took 80 680 accepted and 88 141 rejected steps; with every
             # driven candidate at its null the solve ran out at 100 000; here 7 123 steps).
             root = optx.Newton(rtol=1e-8, atol=1e-10)
-            sol = diffrax.diffeqsolve(diffrax.ODETerm(field), diffrax.Kvaerno5(root_finder=root), t[0], t[-1], None,
-                                      z0, saveat=diffrax.SaveAt(ts=t), stepsize_controller=diffrax.StepTo(ts=t),
-                                      max_steps=t.shape[0], throw=False, adjoint=settings.make_adjoint())
-            z, result, steps = sol.ys, sol.result._value, sol.stats["num_accepted_steps"]
+
+            def solve(solver):
+                sol = diffrax.diffeqsolve(diffrax.ODETerm(field), solver, t[0], t[-1], None, z0,
+                                          saveat=diffrax.SaveAt(ts=t), stepsize_controller=diffrax.StepTo(ts=t),
+                                          max_steps=t.shape[0], throw=False, adjoint=settings.make_adjoint())
+                return sol.ys, sol.result._value, sol.stats["num_accepted_steps"]
+
+            # Where Kvaerno5's stage equations have no Newton solution at a step (a Dahl element
+            # with k / F_c ~ 1e6 1/m: h |lambda| ~ 300 at 10 ms samples, measured on the Zillen PK
+            # fit), the same grid is solved by implicit Euler (first order, L-stable; converged
+            # there). Under vmap both branches run: the driven solve is cheap.
+            primary = solve(diffrax.Kvaerno5(root_finder=root))
+            z, result, steps = jax.lax.cond(primary[1] == 0, lambda: primary,
+                                            lambda: solve(diffrax.ImplicitEuler(root_finder=root)))
         f_f = jax.vmap(force)(v, z, x, inputs.p_A_drive, inputs.p_B_drive)
         signals = {"F": f_p - f_f - inputs.driven_mass * acc}
         for e in self.effects:

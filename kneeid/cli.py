@@ -171,6 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--table-prior", default="start", choices=["start", "table"],
                    help="valve tables' smoothness prior on the correction to the start tables ('start', default) or, "
                         "between visited entries, on the tables themselves ('table')")
+    f.add_argument("--init-tables", default="best", choices=["best", "start"],
+                   help="orifice stage's start tables: per path the start's or the classic per-test procedure's, "
+                        "whichever simulates that path's orifice tests better ('best', default), or the start's")
     f.add_argument("--max-steps", type=int, default=6, help="LM iterations per stage (the joint stage gets a third)")
     f.add_argument("--window", type=float, default=1.0, help="multiple-shooting window length (s)")
     f.add_argument("--no-plots", action="store_true")

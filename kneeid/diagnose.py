@@ -236,22 +236,33 @@ class _Fitter:
         loc = np.array([float(states.get(n, 0.0)) for n in lm.local_names])
         return jnp.asarray(np.concatenate([np.asarray(theta), loc]))
 
-    def loss(self, theta, states, free=()) -> float:
-        """Data loss 1/2 sum r^2 over the windows (priors left out)."""
+    def windows(self, free=()) -> list:
+        """The windows still in the fit of the candidates ``free`` (a mask per batch)."""
+        return [a.copy() for a in self.lm(free).active]
+
+    def loss(self, theta, states, free=(), over=None) -> float:
+        """Data loss 1/2 sum r^2 (priors left out) over the windows ``over`` (a mask per batch,
+        e.g. the control fit's :meth:`windows`), by default those still in this model's fit.
+        Losses of different models are compared over the same windows: inf if any of those
+        failed in this model's fit or fails at ``theta`` (a candidate whose solves fail has
+        failed, not fitted well)."""
         lm = self.lm(free)
+        over = self.windows(free) if over is None else over
+        if any(np.any(o & ~a) for o, a in zip(over, lm.active)):
+            return np.inf
         full = self.full(theta, states, free)
-        return lm.loss(full) - lm._prior(full)
+        return lm.loss(full, windows=over) - lm._prior(full)
 
     def n_residuals(self) -> int:
         return int(sum(b.mask.sum() * len(b.targets) for b in self.batches))
 
-    def heldout_loss(self, theta, free=(), steps: int = 4, states=None) -> float:
+    def heldout_loss(self, theta, free=(), steps: int = 4, states=None, over=None) -> float:
         """Data loss on these (held-out) windows with every parameter fixed at ``theta`` and
         only the window initial states re-estimated (a few LM iterations from the measured
         states, or from ``states``): prediction of tests the parameters never saw, judged like
         the fitted ones. (Globals are held only by a fitter made with ``pin_globals``.)"""
         th, st, _, _, _ = self.run(theta, states or {}, free, steps, lambda s: None)
-        return self.loss(theta, st, free)
+        return self.loss(theta, st, free, over)
 
     def run(self, theta, states, free, max_steps, log, hold=None):
         """``max_steps`` LM iterations from ``theta`` and window ``states`` with the candidates
@@ -492,6 +503,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     nom_held = _Fitter(nom_prob, rec, held, sigmas, window, pin_globals=True) if held else None
     L_nom = nom_train.loss(th_n, states)
     L_held_nom = nom_held.heldout_loss(th_n) if nom_held else 0.0
+    if nom_train.lm(()).failures:
+        log(f"  nominal fit: {len(nom_train.lm(()).failures)} window(s) left out (solve failed); every model is "
+            "compared over the windows left")
 
     # 2. mismatch ---------------------------------------------------------------------
     log("step 2: locating the mismatch")
@@ -520,8 +534,11 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     phi_h = max(2.0 * L_held_nom / max(n_held, 1), 1e-12) if n_held else 1.0
     log("  nominal control fit (no candidate) for the same iterations")
     th_c, st_c, _, _, _ = nom_train.run(th_n, states, (), candidate_steps, lambda s: None)
-    L_ctrl = nom_train.loss(th_c, st_c)
     L_held_ctrl = nom_held.heldout_loss(th_c) if nom_held else 0.0
+    # Every model's loss is taken over the windows the control fit kept.
+    ref = nom_train.windows()
+    ref_h = nom_held.windows() if nom_held else None
+    L_ctrl = nom_train.loss(th_c, st_c, over=ref)
     control = nom_prob.param.unpack(jnp.asarray(th_c), nom_prob.base)
     fits = {}
     chosen = [r["effect"] for r in ranking[:top]]
@@ -561,7 +578,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                     th_g, st_g, _, _, _ = tr.run(th_g, st_c, tuple(combo), profile_steps, lambda s: None, hold=eff_idx)
                 else:
                     st_g = st_c
-                L_g = tr.loss(th_g, st_g, tuple(combo))
+                L_g = tr.loss(th_g, st_g, tuple(combo), over=ref)
                 c_g = cp.param.unpack(jnp.asarray(th_g), cp.base)
                 profile.append({"start": label, "loss": float(L_g), "theta": th_g, "states": st_g,
                                 "parameters": next(e.values() for e in c_g.effects if e.name == n)})
@@ -574,13 +591,13 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             # and magnitude) with the other at its null or at its own fitted magnitude,
             # whichever start fits best (fitted alone, each may have absorbed part of the other).
             starts = _pair_starts(combo, fits, cp, _theta_at(cp, {}))
-            losses = [tr.loss(th_s, st_s, tuple(combo)) for th_s, st_s in starts]
-            k_best = int(np.nanargmin(np.where(np.isfinite(losses), losses, np.nan)))
+            losses = [tr.loss(th_s, st_s, tuple(combo), over=ref) for th_s, st_s in starts]
+            k_best = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
             th0, st0 = starts[k_best]
         th, st, hist_c, it_c, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: None)
-        L = tr.loss(th, st, tuple(combo))
+        L = tr.loss(th, st, tuple(combo), over=ref)
         held_fitter = _Fitter(cp, rec, held, sigmas, window, pin_globals=True) if held else None
-        Lh = held_fitter.heldout_loss(th, tuple(combo)) if held else L_held_ctrl
+        Lh = held_fitter.heldout_loss(th, tuple(combo), over=ref_h) if held else L_held_ctrl
         # The null model's loss is the best of two nominal-model fits: the control fit, and the
         # candidate's own fit with the candidate set back to its null (window states
         # re-estimated). A candidate fit also moves the nuisance parameters; if the loss it
@@ -589,8 +606,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         null_theta = _theta_at(cp, {n: LIBRARY[n].null for n in combo})
         for n in combo:
             th_null[cp.effect_slices[n]] = null_theta[cp.effect_slices[n]]
-        L_drop = _Fitter(cp, rec, train, sigmas, window, pin_globals=True).heldout_loss(th_null, tuple(combo), states=st)
-        Lh_drop = held_fitter.heldout_loss(th_null, tuple(combo)) if held else L_held_ctrl
+        L_drop = _Fitter(cp, rec, train, sigmas, window, pin_globals=True).heldout_loss(th_null, tuple(combo), states=st,
+                                                                                         over=ref)
+        Lh_drop = held_fitter.heldout_loss(th_null, tuple(combo), over=ref_h) if held else L_held_ctrl
         L0, Lh0 = min(L_ctrl, L_drop), min(L_held_ctrl, Lh_drop)
         k = int(sum(len(cp.effect_slices[n]) for n in combo))
         lr = 2.0 * (L0 - L) / phi
@@ -600,7 +618,12 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # A magnitude below what the data resolve (e.g. a delay of a hundredth of a sample) is
         # not a finding, whatever it does to the loss.
         resolved = all(e.resolved() for e in c_fit.effects if e.name in combo)
-        res = {"combo": list(combo), "theta": th, "states": st, "loss": L, "loss_held": Lh, "k": k,
+        failures = tr.lm(tuple(combo)).failures + (held_fitter.lm(tuple(combo)).failures if held else [])
+        if not np.isfinite(L) or not np.isfinite(Lh):
+            log(f"  {'+'.join(combo)}: the fit failed on windows the control fit kept ("
+                + "; ".join(f"{f['window']}: {f['solver']}" for f in failures[:3]) + ("; ..." if len(failures) > 3 else "")
+                + "); rejected")
+        res = {"failures": failures, "combo": list(combo), "theta": th, "states": st, "loss": L, "loss_held": Lh, "k": k,
                "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
                "lr_train": lr, "lr_held": lr_h, "critical": crit, "problem": cp, "fitter": tr,
                "circuit": c_fit, "resolved": resolved,
@@ -615,7 +638,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         if out is not None:  # partial results of a long run are kept
             done.append({k: res[k] for k in ("combo", "loss", "loss_held", "loss_effect_removed",
                                               "loss_held_effect_removed", "k", "lr_train", "lr_held", "critical",
-                                              "resolved", "accepted", "profile")} | {"parameters": {
+                                              "resolved", "accepted", "profile", "failures")} | {"parameters": {
                 e.name: e.values() for e in res["circuit"].effects if e.name in combo}})
             _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,
                                                       "fits": done})

@@ -137,6 +137,17 @@ def _speed(v):
     return jnp.sqrt(v * v + _TINY**2)
 
 
+def _direction_weight(ctx) -> Array:
+    """Weight of the positive-velocity branch at ctx["v"]: the C1 blend across v = 0 of the
+    circuit's Stribeck friction (Eq 4.8's epsilon x its blend), 1 mm/s wide for another model."""
+    fr = ctx.get("friction_model")
+    if isinstance(fr, StribeckFriction):
+        width = fr.blend * 0.5 * (fr.positive.epsilon + fr.negative.epsilon)
+    else:
+        width = 1e-3
+    return _smoothstep(0.5 + ctx["v"] / (2.0 * width))
+
+
 def _branch_params(fr: StribeckFriction, v):
     """Direction-blended Stribeck parameters and saturation, as in StribeckFriction.force."""
     eps_mid = 0.5 * (fr.positive.epsilon + fr.negative.epsilon)
@@ -216,20 +227,30 @@ class Presliding(AbstractEffect):
 
 
 class PressureDependentFriction(AbstractEffect):
-    """Seal friction growing with chamber pressure: F_f x (1 + kappa p_g / 5 bar), p_g the mean
-    gauge pressure of the chambers (kappa dimensionless, signed)."""
+    """Seal friction growing with chamber pressure: F_f x (1 + kappa(v) p_g / 5 bar), p_g the
+    mean gauge pressure of the chambers, kappa = (kappa_+, kappa_-) per direction of motion
+    (dimensionless, signed), blended across v = 0 as the Stribeck branches are. A lip seal is
+    pressed against its counterface by the pressure behind it, so the two directions need not
+    grow alike (measured on the Zillen seal recordings: 1 to 7 bar raised the fitted Coulomb
+    level from 5.0 to 12.2 N in one direction and left the other at 2.9-3.1 N)."""
 
-    kappa: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    kappa: Array = eqx.field(converter=jnp.asarray, default_factory=lambda: jnp.zeros(2))
     name: ClassVar[str] = "pressure_dependent_friction"
     parameters: ClassVar[dict] = {"kappa": ("affine0", 0.1)}
-    null: ClassVar[dict] = {"kappa": 0.0}
-    probe: ClassVar[dict] = {"kappa": 0.1}
+    null: ClassVar[dict] = {"kappa": [0.0, 0.0]}
+    probe: ClassVar[dict] = {"kappa": [0.1, 0.1]}
     configurations: ClassVar[tuple] = ("cylinder_free", "cylinder_driven")
     regimes: ClassVar[tuple] = ("high pressure", "low pressure")
 
+    def __check_init__(self):
+        if jnp.shape(self.kappa) != (2,):
+            raise ValueError(f"pressure_dependent_friction: kappa must be (kappa_+, kappa_-), got shape "
+                             f"{jnp.shape(self.kappa)}")
+
     def friction_scale(self, ctx):
         p_g = 0.5 * (ctx["p_A"] + ctx["p_B"]) - P_ATM
-        return 1.0 + self.kappa * p_g / 5e5
+        lam = _direction_weight(ctx)
+        return 1.0 + (lam * self.kappa[0] + (1.0 - lam) * self.kappa[1]) * p_g / 5e5
 
 
 class PositionDependentFriction(AbstractEffect):

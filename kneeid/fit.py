@@ -33,6 +33,14 @@ GROUPS = ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "valve.cd", "valve.
 #: Lower bound of the cracking ratio: P_atm / P_supply (Table 4.2, min P_d/P_u).
 A_MIN = P_ATM / 7.0e5
 _FRICTION_FIELDS = ("F_sf", "F_cf", "C_vf", "xdot_s", "delta")
+#: Physical limits of the Stribeck parameters (Eq 4.7), in SI: forces up to 10 kN (about 8x
+#: the DNC-50's thrust at 7 bar), a Stribeck velocity of 0.1 mm/s to 1 m/s and an exponent of
+#: 0.25 to 4 (0.5-2 in Armstrong-Helouvry, Dupont and Canudas de Wit, Automatica 30 (1994)).
+#: Without them a fit on tests at a narrow band of speeds can run the curve off to xdot_s,
+#: delta -> inf (measured on the Zillen PK recordings: delta 166, xdot_s inf, then NaN
+#: Jacobians).
+FRICTION_BOUNDS = {"F_sf": (1e-3, 1e4), "F_cf": (1e-3, 1e4), "C_vf": (1e-6, 1e5), "xdot_s": (1e-4, 1.0),
+                   "delta": (0.25, 4.0)}
 
 
 def _sig(x):
@@ -51,6 +59,7 @@ class _Leaf:
     kind: str            # log | clip_b | clip_a | clip01 | sigmoid01 | affine
     mask: np.ndarray     # which entries train
     scale: float = 1.0
+    box: tuple | None = None  # physical (lo, hi) of a "log" leaf, enforced as a box on theta
 
 
 class Parametrisation:
@@ -95,14 +104,14 @@ class Parametrisation:
             for d in ("positive", "negative"):
                 for f in _FRICTION_FIELDS:
                     leaves.append(_Leaf(f"friction.{d}.{f}", lambda c, d=d, f=f: getattr(getattr(c.friction, d), f),
-                                        "log", np.ones((), bool), 1.0))
+                                        "log", np.ones((), bool), 1.0, FRICTION_BOUNDS[f]))
         if "friction.levels" in groups and "friction" not in groups:
             # Only the force levels (F_sf, F_cf) per direction: what tests at a single speed can
             # determine (their split is then fixed by the damping, not by the data).
             for d in ("positive", "negative"):
                 for f in ("F_sf", "F_cf"):
                     leaves.append(_Leaf(f"friction.{d}.{f}", lambda c, d=d, f=f: getattr(getattr(c.friction, d), f),
-                                        "log", np.ones((), bool), 1.0))
+                                        "log", np.ones((), bool), 1.0, FRICTION_BOUNDS[f]))
         if "vessel.dead_volume" in groups:
             leaves.append(_Leaf("vessel.dead_volume", lambda c: c.vessel.dead_volume, "log", np.ones((), bool), 1e-6))
         self.effect_configurations = {}
@@ -196,6 +205,8 @@ class Parametrisation:
         parts = []
         for lf in self.leaves:
             x = np.asarray(lf.get(circuit))
+            if lf.box is not None:
+                x = np.clip(x, *lf.box)
             parts.append(np.atleast_1d(self._to_theta(lf.kind, x, lf.scale))[np.atleast_1d(lf.mask)])
         return jnp.asarray(np.concatenate(parts) if parts else np.zeros(0))
 
@@ -254,6 +265,11 @@ class Parametrisation:
         """Box bounds of theta (-inf / inf where unbounded), for projected steps."""
         lo, hi = [], []
         for lf, n in zip(self.leaves, self.sizes):
+            if lf.box is not None:  # "log": theta = log(x / scale)
+                b = tuple(np.log(np.asarray(lf.box, float) / lf.scale))
+                lo += [b[0]] * n
+                hi += [b[1]] * n
+                continue
             b = self._BOX.get(lf.kind, (-np.inf * lf.scale, np.inf * lf.scale))
             lo += [b[0] / lf.scale] * n
             hi += [b[1] / lf.scale] * n
@@ -582,17 +598,18 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
         state = opt.init(theta)
         vg = jax.jit(jax.value_and_grad(lambda th: 0.5 * jnp.sum(resid(th) ** 2)))
     lm = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-9)
+    lo_b, hi_b = (jnp.asarray(b) for b in param.bounds())  # projected after each step (chunk for "lm")
     while it < max_steps:
         n = min(chunk, max_steps - it)
         if optimizer == "lm":
             sol = optx.least_squares(resid, lm, theta, max_steps=n, throw=False)
-            theta = sol.value
+            theta = jnp.clip(sol.value, lo_b, hi_b)
             converged = bool(sol.result == optx.RESULTS.successful)
         else:
             for _ in range(n):
                 val, g = vg(theta)
                 upd, state = opt.update(g, state)
-                theta = optax.apply_updates(theta, upd)
+                theta = jnp.clip(optax.apply_updates(theta, upd), lo_b, hi_b)
         it += n
         cur = loss(theta)
         if not np.isfinite(cur):
@@ -886,15 +903,17 @@ class SparseLM:
         return (0.5 * float(np.sum(self.prior_w * loc**2)) + 0.5 * float(glob @ self.Q @ glob)
                 + float(th[:self.P] @ self._g_table) - self._k_table)
 
-    def loss(self, theta) -> float:
-        """Loss over the active windows (plus the window-state prior); inf if any of them
-        fails at ``theta``."""
+    def loss(self, theta, windows=None) -> float:
+        """Loss over the active windows, or over ``windows`` (a boolean mask per batch), plus
+        the window-state prior; inf if any of them fails at ``theta``."""
         te = jnp.concatenate([theta, jnp.zeros(1)])
         total = self._prior(theta)
         for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
+            act = self.active[k] if windows is None else np.asarray(windows[k], bool)
+            if not act.any():
+                continue
             r, codes = res(te, self.base, self.sig, b.inputs, tg, mask, local)
             r, codes = np.asarray(r), np.asarray(codes)
-            act = self.active[k]
             if np.any(act & ((codes != 0) | ~np.all(np.isfinite(r), axis=1))):
                 return np.inf
             total += float(np.sum(_huber_rho(r[act], self.huber)))
@@ -1131,6 +1150,40 @@ STAGES = {
 }
 
 
+def initial_tables(circuit: Circuit, rec: Recording, test_ids, log=print) -> tuple[Circuit, dict]:
+    """Start tables for the orifice stage: per flow path, the start's tables or the thesis's
+    per-test procedure (:func:`kneeid.classic.classic_valve`: Eq 4.20 fitted to dP/dt test by
+    test, interpolated between tested nodes), whichever simulates that path's own orifice tests
+    better (sum of their p_vessel MAE over whole-test simulations). A trusted start (the
+    appendix I tables on a rig they describe) is kept; a start far from the rig is replaced
+    where the data say so (measured from ``--start perturbed:1`` on the bundled data: summed
+    MAE over the 80 training vessel tests 2.69e6 Pa at the start, 7.4e4 classic, 1.6e4 truth).
+    Returns the circuit and, per path, the choice and both sums."""
+    from .classic import classic_valve
+
+    ids = [t for t in test_ids if rec.tests[t].attrs.get("kind") in ("orifice_charge", "orifice_discharge")]
+    if not ids:
+        return circuit, {}
+    classic, _ = classic_valve(circuit, rec, ids, log=log)
+    m_start = metrics(rec, simulate_tests(circuit, rec, ids))
+    m_classic = metrics(rec, simulate_tests(classic, rec, ids))
+    report = {}
+    for p in PATHS:
+        channel, side = p.split("_")
+        kind = "orifice_charge" if side == "inlet" else "orifice_discharge"
+        own = [t for t in ids if rec.tests[t].attrs.get("kind") == kind and rec.tests[t].attrs.get("channel") == channel]
+        if not own:
+            continue
+        s = float(np.sum([m_start[t]["p_vessel"]["mae"] for t in own]))
+        c = float(np.sum([m_classic[t]["p_vessel"]["mae"] for t in own]))
+        choice = "classic" if c < s else "start"
+        if choice == "classic":
+            circuit = eqx.tree_at(lambda cc, p=p: getattr(cc.valve, p), circuit, getattr(classic.valve, p))
+        report[p] = {"choice": choice, "tests": len(own), "mae_sum_start_Pa": s, "mae_sum_classic_Pa": c}
+        log(f"  {p:9s}: {len(own)} tests, summed p_vessel MAE start {s:.4g} Pa, classic {c:.4g} Pa -> {choice}")
+    return circuit, report
+
+
 def run_fit_cli(args):
     """``kneeid fit FILE --out DIR``: staged joint identification (orifice tables on the vessel
     tests, friction and dead volumes on the cylinder tests, then every group on every training
@@ -1182,12 +1235,19 @@ def run_fit_cli(args):
             circuit, rep = initial_friction_from_map(circuit, rec, ids, log=log)
             stages_run.append({"stage": "friction_map", "groups": ["friction"], "tests": ids, "iterations": 0,
                                "converged": True, "seconds": 0.0, "report": rep})
+        if stage == "orifice" and getattr(args, "init_tables", "best") == "best":
+            log("stage init_tables: start or classic per-test tables, per path, by their own tests")
+            circuit, init_report = initial_tables(circuit, rec, ids, log=log)
+            stages_run.append({"stage": "init_tables", "groups": ["valve.A_eff", "valve.b", "valve.a", "valve.beta"],
+                               "tests": ids, "iterations": 0, "converged": True, "seconds": 0.0, "report": init_report})
         entries = None
         if stage == "cylinder" and orifice_undetermined is not None:
             # The cylinder tests visit table entries no orifice test does (near neutral); their
             # b, a and beta are trained here, or nothing would: the joint stage does not train a.
             entries = {}
             for name in orifice_undetermined:
+                if "[" not in name:  # a scalar (a sensor offset): not a table entry
+                    continue
                 leaf, k = name.split("[")
                 if leaf.rsplit(".", 1)[1] in ("b", "a", "beta"):
                     entries.setdefault(leaf, np.zeros(len(circuit.valve.u_grid), bool))[int(k.rstrip("]"))] = True
@@ -1243,8 +1303,10 @@ def run_fit_cli(args):
 
 
 def perturb(circuit: Circuit, seed: int) -> Circuit:
-    """Start far from the truth: tables x U(0.5, 1.5), friction x U(0.5, 2), dead volumes
-    x U(0.5, 2) (issue 4's recovery test)."""
+    """Start far from the truth (issue 4's recovery test): every table entry x U(0.5, 1.5)
+    (A_eff, and b, a, beta clipped to their Table 4.2 bounds), friction x U(0.5, 2), dead
+    volumes x U(0.5, 2). The b, a, beta draws come after the others, so a seed gives the same
+    A_eff, friction and dead volumes as before they were added."""
     rng = np.random.default_rng(seed)
     c = circuit
     for p in PATHS:
@@ -1256,4 +1318,10 @@ def perturb(circuit: Circuit, seed: int) -> Circuit:
             c = eqx.tree_at(lambda cc, d=d, f=f: getattr(getattr(cc.friction, d), f), c, jnp.asarray(val * rng.uniform(0.5, 2.0)))
     for n in ("V_0A", "V_0B"):
         c = eqx.tree_at(lambda cc, n=n: getattr(cc.cylinder, n), c, jnp.asarray(float(getattr(c.cylinder, n)) * rng.uniform(0.5, 2.0)))
+    box = {"b": Parametrisation._BOX["clip_b"], "a": Parametrisation._BOX["clip_a"], "beta": Parametrisation._BOX["clip01"]}
+    for p in PATHS:
+        for f, (lo, hi) in box.items():
+            v = np.asarray(getattr(getattr(c.valve, p), f))
+            new = np.clip(v * rng.uniform(0.5, 1.5, v.shape), lo, hi)
+            c = eqx.tree_at(lambda cc, p=p, f=f: getattr(getattr(cc.valve, p), f), c, jnp.asarray(new))
     return c

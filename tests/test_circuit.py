@@ -201,3 +201,23 @@ def test_driven_piston_with_a_friction_state_has_forward_mode_sensitivities(circ
     J = np.asarray(jac["F"])[:, 0]
     assert np.max(np.abs(fd)) > 10.0  # N per s of lag: the lag matters on this motion
     np.testing.assert_allclose(J, fd, atol=0.03 * np.max(np.abs(fd)))  # measured: 1.2 %
+
+
+def test_driven_piston_with_a_very_stiff_dahl_element_still_solves(circuit):
+    # A Dahl element with k / F_c ~ 1e8 1/m (F_c at its 1 mN floor, as a real-data fit reached):
+    # Kvaerno5's stage equations have no Newton solution at 10 ms samples; the implicit-Euler
+    # fallback on the same grid solves it, and the element then tracks its saturated value.
+    from kneeid.effects import Presliding
+
+    t = np.arange(0.0, 4.0, 0.01)
+    inp = make_inputs(t, [5.0], [0.0], x_drive=0.02 * np.sin(2 * np.pi * 0.5 * t), p_A_drive=np.full(t.shape, 2e5),
+                      piston_area=4.9e-4)
+    fr = eqx.tree_at(lambda f: (f.positive.F_cf, f.negative.F_cf), circuit.friction, (jnp.asarray(1e-3), jnp.asarray(1e-3)))
+    c = eqx.tree_at(lambda c: (c.friction, c.effects), circuit, (fr, (Presliding(phi=0.3, k_N_m=2e5),)))
+    sim = c.simulate("cylinder_driven", inp)
+    assert int(sim.result) == 0
+    F = np.asarray(sim.signals["F"])
+    assert np.all(np.isfinite(F))
+    ref = np.asarray(eqx.tree_at(lambda c: c.friction, circuit, fr).simulate("cylinder_driven", inp).signals["F"])
+    # phi F_c (w - sat) is at most 0.3 mN x 2 here: the element cannot move F by more.
+    assert np.max(np.abs(F - ref)) < 1e-3

@@ -119,19 +119,19 @@ def test_supply_offset_moves_a_charged_vessel_not_a_discharged_one(circuit):
 
 
 def test_effect_parameters_are_trainable_leaves(circuit):
-    c = _with(circuit, SensorOffsets(), make_effect("pressure_dependent_friction", {"kappa": 0.2}),
+    c = _with(circuit, SensorOffsets(), make_effect("pressure_dependent_friction", {"kappa": [0.2, 0.1]}),
               make_effect("sensor_delay", {"delay_s": [0.0, 0.004, 0.0, 0.0, 0.0]}))
     param = Parametrisation(c, ("effects",))
     names = param.names()
-    assert "effects.pressure_dependent_friction.kappa" in names
+    assert "effects.pressure_dependent_friction.kappa[1]" in names
     assert "effects.sensor_delay.delay_s[1]" in names
     theta = param.pack(c)
     back = param.unpack(theta, c)
-    assert float(back.effects[1].kappa) == pytest.approx(0.2)
+    np.testing.assert_allclose(np.asarray(back.effects[1].kappa), [0.2, 0.1], rtol=1e-12)
     assert float(back.effects[2].delay_s[1]) == pytest.approx(0.004)
     # Only the effects acting in a configuration are relevant to its tests.
     rel_vessel = {names[i] for i in param.relevant("vessel", [5.0])}
-    assert "effects.pressure_dependent_friction.kappa" not in rel_vessel
+    assert "effects.pressure_dependent_friction.kappa[0]" not in rel_vessel
     assert "effects.sensor_delay.delay_s[0]" in rel_vessel
 
 
@@ -149,10 +149,12 @@ def test_gradient_of_a_candidate_parameter_matches_finite_differences(circuit, n
     inp = _inputs(conf)
     cls = LIBRARY[name]
     field = next(iter(cls.parameters))
-    p0 = float(np.atleast_1d(cls.probe[field])[0])
+    probe = np.asarray(cls.probe[field], float)
+    p0 = float(np.atleast_1d(probe)[0])
 
-    def loss(val):
-        e = make_effect(name, {field: val})
+    def loss(val):  # the field's first entry (a vector field keeps its other probe entries)
+        full = jnp.asarray(probe).at[0].set(val) if probe.ndim else val
+        e = make_effect(name, {field: full})
         y = _with(circuit, e).simulate(conf, inp, settings).signals[signal]
         return jnp.mean((y / (1e5 if signal.startswith("p") else 1e-2)) ** 2)
 

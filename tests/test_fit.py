@@ -31,6 +31,13 @@ def test_parametrisation_round_trip_and_bounds(circuit):
     low = p.unpack(th - 50.0, circuit)
     assert np.all(np.asarray(low.valve.A_exhaust.a)[np.asarray(circuit.valve.A_exhaust.A_eff) > 0] >= 1e5 / 7e5 - 1e-12)
     assert 0 < float(wild.valve.cd.value) <= 1
+    # Friction parameters are boxed to their physical limits (a "log" leaf: a box on theta).
+    lo, hi = p.bounds()
+    i = p.names().index("friction.positive.delta")
+    assert np.exp([lo[i], hi[i]]) == pytest.approx([0.25, 4.0], rel=1e-12)
+    assert np.isinf(hi[p.names().index("valve.A_inlet.A_eff[30]")])
+    far = eqx.tree_at(lambda c: c.friction.negative.xdot_s, circuit, jnp.asarray(50.0))
+    assert float(p.unpack(p.pack(far), circuit).friction.negative.xdot_s) == pytest.approx(1.0, rel=1e-12)
 
 
 def test_noise_level_estimate(rng):
@@ -159,6 +166,30 @@ def test_friction_levels_fit_on_real_seal_recording():
         float(res.circuit.friction.positive.F_cf + res.circuit.friction.positive.F_sf)
 
 
+def test_stribeck_fit_on_a_narrow_band_of_speeds_stays_within_physical_limits():
+    """The real PK seal recording at 1 bar moves at a narrow band of speeds; unbounded, the
+    full Stribeck fit ran xdot_s and delta off to infinity (NaN Jacobians, every window lost)."""
+    from kneeid.fit import FRICTION_BOUNDS, metrics, simulate_tests
+    from kneeid.importers import import_zillen
+
+    from .conftest import REAL_DATA
+
+    f = REAL_DATA / "PK_1bar.csv"
+    if not f.exists():
+        pytest.skip("../shared/real-data not present")
+    rec = import_zillen([f])
+    tid = list(rec.tests)[0]
+    base = thesis_circuit()
+    before = metrics(rec, simulate_tests(base, rec, [tid]))[tid]["F"]["rmse"]
+    res = fit(base, rec, [tid], ("friction",), max_steps=12, log=lambda s: None)
+    assert not res.failures
+    for d in ("positive", "negative"):
+        for k, (lo, hi) in FRICTION_BOUNDS.items():
+            assert lo * (1 - 1e-9) <= float(getattr(getattr(res.circuit.friction, d), k)) <= hi * (1 + 1e-9), (d, k)
+    after = metrics(rec, simulate_tests(res.circuit, rec, [tid]))[tid]["F"]["rmse"]
+    assert np.isfinite(after) and after < 0.3 * before
+
+
 def test_a_failing_solve_is_reported_by_name_and_the_fit_goes_on(vessel_rec):
     import dataclasses
 
@@ -204,3 +235,26 @@ def test_table_entries_restrict_the_trained_entries_of_a_table():
     before, after = np.asarray(getattr(c.valve, leaf).a), np.asarray(getattr(moved.valve, leaf).a)
     assert after[k] == pytest.approx(min(before[k] + 0.05, 1.0), abs=1e-12)
     assert np.all(np.delete(after, k) == np.delete(before, k))
+
+
+def test_initial_tables_keep_a_good_start_and_replace_a_far_one():
+    """Per path, the start's tables or the classic per-test ones, by the path's own tests."""
+    from pathlib import Path
+
+    from kneeid.fit import initial_tables, perturb
+    from kneeid.recording import read_recording
+
+    rec = read_recording(Path(__file__).resolve().parents[1] / "data" / "default.h5")
+    ids = ["orifice_A_charge_6p0", "orifice_A_charge_7p0", "orifice_B_discharge_6p0", "orifice_B_discharge_7p0"]
+    truth = thesis_circuit()
+    kept, rep = initial_tables(truth, rec, ids, log=lambda s: None)
+    assert set(rep) == {"A_inlet", "B_exhaust"} and all(r["choice"] == "start" for r in rep.values())
+    assert np.array_equal(np.asarray(kept.valve.A_inlet.A_eff), np.asarray(truth.valve.A_inlet.A_eff))
+    far = perturb(truth, 1)
+    new, rep = initial_tables(far, rec, ids, log=lambda s: None)
+    assert rep["A_inlet"]["choice"] == "classic"
+    assert rep["A_inlet"]["mae_sum_classic_Pa"] < 0.8 * rep["A_inlet"]["mae_sum_start_Pa"]  # measured 0.57
+    k = 30  # 6.0 V: a tested node; the classic estimate is near the truth there
+    assert float(new.valve.A_inlet.A_eff[k]) == pytest.approx(float(truth.valve.A_inlet.A_eff[k]), rel=0.03)
+    # Paths without tests of their own are left alone.
+    assert np.array_equal(np.asarray(new.valve.A_exhaust.A_eff), np.asarray(far.valve.A_exhaust.A_eff))

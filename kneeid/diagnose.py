@@ -220,6 +220,15 @@ class _Fitter:
         self.sigmas = sigmas
         self.window_states = window_states
         self._lm = {}
+        #: Entries always held at their start: the force sensor's offset when no test of the
+        #: recording measures F with the rod at rest (cylinder_fixed). On a driven rod a
+        #: constant offset o_F is the same as moving o_F from one direction's friction level to
+        #: the other's (exactly, wherever |v| > epsilon), so the fit cannot tell them apart;
+        #: measured on the Zillen PK recordings: o_F 3.7 N took the negative-direction friction
+        #: down to its 1 mN bound and a pressure dependence then needed kappa_- = 47.
+        confs = {rec.tests[t].configuration for t in rec.tests}
+        self.held = np.asarray([i for i, n in enumerate(prob.names) if n == "effects.sensor_offsets.o_F"]
+                               if "cylinder_fixed" not in confs else [], int)
 
     def lm(self, free: tuple) -> SparseLM:
         if free not in self._lm:
@@ -227,6 +236,7 @@ class _Fitter:
             for name, idx in self.prob.effect_slices.items():
                 if name != "sensor_offsets" and name not in free:
                     pin[idx] = _PIN
+            pin[self.held] = _PIN
             self._lm[free] = SparseLM(self.prob.param, self.prob.base, self.batches, self.sigmas, FIT_SETTINGS,
                                       self.window_states, table_prior=False, pin=pin)
         return self._lm[free]
@@ -416,7 +426,7 @@ def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candida
     g = g.copy()
     g[loc] += lm.prior_w * np.asarray(full_0)[P:]
     eff_idx = np.concatenate([prob.effect_slices[n] for n in candidates])
-    nuis = np.setdiff1d(np.arange(P + lm.L), eff_idx)
+    nuis = np.setdiff1d(np.arange(P + lm.L), np.concatenate([eff_idx, fitter.held]))
     # The valve tables are held, not treated as nuisance: with a free entry at every visited
     # command, a table absorbs to first order anything that acts through the command or the
     # flow (a null offset is a shift of the visited entries), and the score would credit no
@@ -658,7 +668,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         lr2 = 2.0 * (single["loss"] - fits[pair]["loss"]) / phi
         lr2_h = 2.0 * (single["loss_held"] - fits[pair]["loss_held"]) / phi_h
         log(f"  second effect given the first: train LR {lr2:.1f}, held-out LR {lr2_h:.1f} (crit {crit2:.1f})")
-        if lr2 >= crit2 and (lr2_h >= crit2 or not held):
+        if lr2 >= crit2 and (lr2_h >= crit2 or not held) and fits[pair]["resolved"]:
             conclusion_effects = list(pair)
 
     # 5. report -----------------------------------------------------------------------

@@ -163,3 +163,26 @@ def test_pair_starts_combine_the_members_fits_by_name():
     starts = _pair_starts(("e1", "e2"), {("e1",): f1, ("e2",): f2}, cp, np.array([0.0, 0.0, 0.0]))
     got = [(th.tolist(), st["w"]) for th, st in starts]
     assert got == [([1.0, 0.3, 0.0], 1.0), ([1.0, 0.3, 0.7], 1.0), ([2.0, 0.0, 0.7], 2.0), ([2.0, 0.3, 0.7], 2.0)]
+
+
+def _driven_test(tid, n=300, fs=100.0):
+    t = np.arange(n) / fs
+    x = 0.02 * np.sin(2 * np.pi * 0.5 * t)
+    data = {"t": t, "x": x, "p_A": np.full(n, 3e5), "p_B": np.full(n, 1e5), "F": np.zeros(n)}
+    return Test(tid, {"kind": "seal_friction", "configuration": "cylinder_driven", "piston_area_m2": 4.9e-4}, data)
+
+
+def test_force_offset_is_held_where_no_test_separates_it_from_the_friction_levels():
+    # On a driven rod a constant F offset equals shifting friction between the two directions'
+    # levels; without a fixed-rod test the diagnosis holds it at zero (and fits it otherwise).
+    from kneeid import thesis_circuit
+    from kneeid.diagnose import _Fitter, _problem
+
+    rec = Recording(tests={"a": _driven_test("a"), "b": _driven_test("b")})
+    prob = _problem(thesis_circuit(), [])
+    fitter = _Fitter(prob, rec, ["a"], {"F": 0.1}, 1.0)
+    i = prob.names.index("effects.sensor_offsets.o_F")
+    assert list(fitter.held) == [i]
+    assert fitter.lm(()).Q[i, i] >= 1e12
+    rec.tests["c"] = Test("c", {"kind": "fixed_rod", "configuration": "cylinder_fixed"}, {})
+    assert len(_Fitter(prob, rec, ["a"], {"F": 0.1}, 1.0).held) == 0

@@ -1243,22 +1243,21 @@ def run_fit_cli(args):
         entries = None
         if stage == "cylinder" and orifice_undetermined is not None:
             # The cylinder tests visit table entries no orifice test does (near neutral); their
-            # A_eff, b, a and beta are trained here, or nothing would (the joint stage does not
-            # train a). The entries the orifice stage determined are held: trained here on the
-            # cylinder tests alone they absorb what the friction and dead volumes do not yet
-            # explain (measured from --start perturbed:1: the cylinder stage ended at 30 437 and
-            # left the vessel tests' loss at 114 000, from 27 926, for the joint stage to undo).
+            # b, a and beta are trained here, or nothing would: the joint stage does not train a.
+            # (Training only the undetermined entries, A_eff included, was tried from
+            # --start perturbed:1 and was worse: cylinder stage 44 046 against 30 437, joint
+            # stage 137 743 against 127 190 after 3 iterations.)
             entries = {}
             for name in orifice_undetermined:
                 if "[" not in name:  # a scalar (a sensor offset): not a table entry
                     continue
                 leaf, k = name.split("[")
-                entries.setdefault(leaf, np.zeros(len(circuit.valve.u_grid), bool))[int(k.rstrip("]"))] = True
+                if leaf.rsplit(".", 1)[1] in ("b", "a", "beta"):
+                    entries.setdefault(leaf, np.zeros(len(circuit.valve.u_grid), bool))[int(k.rstrip("]"))] = True
             kinds = {leaf.rsplit(".", 1)[1] for leaf in entries}
-            groups = tuple(g for g in groups if g != "valve.A_eff") + tuple(
-                f"valve.{k}" for k in ("A_eff", "b", "a", "beta") if k in kinds)
+            groups = groups + tuple(f"valve.{k}" for k in ("b", "a", "beta") if k in kinds)
             for p in PATHS:
-                for k in ("A_eff", "b", "a", "beta"):
+                for k in ("b", "a", "beta"):
                     entries.setdefault(f"valve.{p}.{k}", np.zeros(len(circuit.valve.u_grid), bool))
         log(f"stage {stage}: groups {', '.join(groups)} on {len(ids)} tests")
         # The table smoothness prior (and its fill-in of unvisited entries) belongs to the stage

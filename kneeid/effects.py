@@ -150,8 +150,7 @@ def _direction_weight(ctx) -> Array:
 
 def _branch_params(fr: StribeckFriction, v):
     """Direction-blended Stribeck parameters and saturation, as in StribeckFriction.force."""
-    eps_mid = 0.5 * (fr.positive.epsilon + fr.negative.epsilon)
-    lam = _smoothstep(0.5 + v / (2.0 * fr.blend * eps_mid))
+    lam = _direction_weight({"v": v, "friction_model": fr})
     br = lambda n: lam * getattr(fr.positive, n) + (1 - lam) * getattr(fr.negative, n)
     eps = br("epsilon")
     sat = _soft_saturate(v / eps, fr.corner)

@@ -453,13 +453,127 @@ def _batched_simulator(conf: str, settings: SolverSettings):
     return _SIMULATORS[key]
 
 
+_INIT_FNS: dict = {}
+
+
+def _initial_state_block(conf: str, names: tuple, settings: SolverSettings):
+    """Jitted, vmapped (residual, Jacobian) of the first seconds of tests with respect to
+    their initial-state corrections (forward sensitivities, as the fit's window states)."""
+    key = (conf, names, settings)
+    if key not in _INIT_FNS:
+        n_loc = _N_STATES[conf]
+        scale = jnp.asarray(_STATE_SCALE[:n_loc])
+
+        def block(z, c, inputs, targets, mask, sig):
+            def build(s):
+                return c, eqx.tree_at(lambda i: i.initial, inputs, inputs.initial.at[:n_loc].add(scale * s))
+
+            sim, jac = simulate_sensitivities(build, z, conf, settings)
+            res = jnp.concatenate([jnp.where(mask, (sim.signals[k] - targets[k]) / sig[k], 0.0) for k in names])
+            J = jnp.concatenate([jnp.where(mask[:, None], jac[k] / sig[k], 0.0) for k in names])
+            return res, J, sim.result
+
+        _INIT_FNS[key] = jax.jit(jax.vmap(block, in_axes=(0, None, 0, 0, 0, 0)))
+    return _INIT_FNS[key]
+
+
+def estimate_initial_states(circuit: Circuit, rec: Recording, test_ids, horizon: float = 0.5,
+                            iterations: int = 6, settings: SolverSettings | None = None, log=None) -> dict:
+    """Initial states for whole-test simulations, estimated from each test's first ``horizon``
+    seconds: test id -> initial vector ([p_vessel or p_A, p_B, x, v], as ``TestInputs.initial``).
+
+    The recorded first sample carries the sensor's noise (and offset) into the state, and a
+    free rod's position is an integrator: a 10 um error there stays in x for the whole test
+    (measured on the bundled 2 Hz free-rod sine with the true parameters: x MAE 5.4x the noise
+    floor from the first sample, 0.66x from the estimate). As in prediction-error practice
+    (Ljung, *System Identification*, 2nd ed., section 7.2; MATLAB's ``compare`` estimates
+    them by default) the initial state is a nuisance estimated from the data: Gauss-Newton on
+    the normalised residuals of the first ``horizon`` s (forward sensitivities), with the
+    window states' prior (3 noise levels about the measured value) and a damping that only
+    accepts decreasing steps. The parameters are not touched. Driven tests have no state."""
+    settings = FIT_SETTINGS if settings is None else settings
+    out = {}
+    by_conf = {}
+    for tid in test_ids:
+        conf = rec.tests[tid].configuration
+        if _N_STATES.get(conf, 0):
+            by_conf.setdefault(conf, []).append(tid)
+    for conf, ids in sorted(by_conf.items()):
+        n_loc = _N_STATES[conf]
+        subs, sig_rows = [], []
+        for tid in ids:
+            test = rec.tests[tid]
+            t = test.data["t"]
+            n = max(2, int(np.searchsorted(t, t[0] + horizon)))
+            subs.append(dataclasses.replace(test, test_id=f"{tid}#init", data={k: v[:n] for k, v in test.data.items()}))
+        names = tuple(k for k in SIGNALS[conf] if all(k in measured(s) for s in subs))
+        # Two starts: the first sample at rest, and (free rod) with the velocity of the first
+        # samples' parabola; per test the one that fits better starts the Gauss-Newton steps
+        # (after an end-stop impact the parabola is off, and the steps only go downhill).
+        starts = [stack([inputs_from_test(s) for s in subs])[0]]
+        inputs, mask = stack([_window_inputs(s) for s in subs])
+        if conf == "cylinder_free":
+            starts.append(inputs)
+        N = mask.shape[1]
+        targets = {k: jnp.asarray(np.stack([np.pad(measured(s)[k], (0, N - len(s.data["t"])), mode="edge")
+                                            for s in subs])) for k in names}
+        for tid in ids:
+            y = measured(rec.tests[tid])
+            sig_rows.append([max(noise_level(y[k]), 1e-12) for k in names])
+        sig = {k: jnp.asarray(np.asarray(sig_rows)[:, j]) for j, k in enumerate(names)}
+        dt = float(np.median(np.diff(np.asarray(inputs.t[0]))))
+        prior = np.stack([_state_prior_sd(conf, {k: float(v[i]) for k, v in sig.items()}, dt)[:n_loc]
+                          / _STATE_SCALE[:n_loc] for i in range(len(ids))])
+        fn = _initial_state_block(conf, names, settings)
+        z = np.zeros((len(ids), n_loc))
+        if len(starts) > 1:
+            costs = []
+            for st in starts:
+                res, _, result = fn(jnp.asarray(z), circuit, st, targets, jnp.asarray(mask), sig)
+                costs.append(np.where(np.asarray(result) == 0, 0.5 * np.sum(np.asarray(res) ** 2, axis=1), np.inf))
+            pick = np.argmin(np.stack(costs), axis=0)
+            init0 = np.stack([np.asarray(starts[k].initial)[i] for i, k in enumerate(pick)])
+            inputs = eqx.tree_at(lambda i: i.initial, inputs, jnp.asarray(init0))
+        lam = np.full(len(ids), 1e-3)
+        cost = None
+        for it in range(iterations + 1):
+            res, J, result = fn(jnp.asarray(z), circuit, inputs, targets, jnp.asarray(mask), sig)
+            res, J = np.asarray(res), np.asarray(J)
+            new_cost = 0.5 * np.sum(res**2, axis=1) + 0.5 * np.sum((z / prior) ** 2, axis=1)
+            new_cost = np.where(np.asarray(result) == 0, new_cost, np.inf)
+            if cost is None:
+                cost, z_ok, J_ok, r_ok = new_cost, z.copy(), J, res
+            else:
+                better = new_cost < cost
+                lam = np.where(better, lam / 3, lam * 10)
+                cost = np.where(better, new_cost, cost)
+                z_ok = np.where(better[:, None], z, z_ok)
+                J_ok = np.where(better[:, None, None], J, J_ok)
+                r_ok = np.where(better[:, None], res, r_ok)
+            if it == iterations:
+                break
+            z = z_ok.copy()
+            for i in range(len(ids)):
+                A = J_ok[i].T @ J_ok[i] + np.diag(1.0 / prior[i] ** 2)
+                g = J_ok[i].T @ r_ok[i] + z_ok[i] / prior[i] ** 2
+                z[i] = z_ok[i] - np.linalg.solve(A + lam[i] * np.diag(np.diag(A)), g)
+        init = np.asarray(inputs.initial).copy()
+        init[:, :n_loc] += z_ok * _STATE_SCALE[:n_loc]
+        for i, tid in enumerate(ids):
+            out[tid] = init[i]
+        if log is not None:
+            log(f"  initial states of {len(ids)} {conf} tests estimated from their first {horizon:g} s")
+    return out
+
+
 def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSettings(), log=None,
-                   devices=None) -> dict:
+                   devices=None, initial_states: dict | None = None) -> dict:
     """Whole-test simulations (no windows): test id -> signals (NumPy). Tests of one
     configuration whose lengths are within a factor 1.6 run as one padded, ``vmap``ped,
     compiled batch (fewer compilations for a little wasted integration). With several
     ``devices`` (default: all, when there is more than one) each batch is sharded across
-    them (:func:`kneeid.batch.shard`)."""
+    them (:func:`kneeid.batch.shard`). ``initial_states`` (test id -> initial vector, e.g.
+    from :func:`estimate_initial_states`) replaces the first recorded sample as the start."""
     groups = {}
     by_conf = {}
     for tid in test_ids:
@@ -475,7 +589,11 @@ def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSe
     out = {}
     done = 0
     for (conf, _), ids in sorted(groups.items()):
-        batch, _ = stack([inputs_from_test(rec.tests[t]) for t in ids])
+        ins = [inputs_from_test(rec.tests[t]) for t in ids]
+        if initial_states:
+            ins = [eqx.tree_at(lambda i: i.initial, inp, jnp.asarray(initial_states[t], dtype=inp.initial.dtype))
+                   if t in initial_states else inp for inp, t in zip(ins, ids)]
+        batch, _ = stack(ins)
         if devices is not None or jax.device_count() > 1:
             batch, _ = shard(batch, devices)
         duration = float(jnp.max(batch.t[:, -1] - batch.t[:, 0]))
@@ -1145,7 +1263,11 @@ STAGES = {
     # The cylinder tests also inform the table areas at their commands (near neutral, between
     # the orifice tests' levels), which the orifice stage leaves least certain.
     "cylinder": (("friction", "cylinder.dead_volumes", "valve.A_eff"), ("cylinder_free", "cylinder_fixed")),
-    "joint": (("valve.A_eff", "valve.b", "valve.beta", "valve.u_neutral", "friction", "cylinder.dead_volumes"),
+    # a too: the cylinder stage corrects a at near-neutral entries the orifice stage got wrong
+    # (perturbed:1: A_exhaust a[22] 0.60 -> 0.83, truth 0.83), and the vessel tests that touch
+    # those entries need A_eff, b, a and beta re-fitted together.
+    "joint": (("valve.A_eff", "valve.b", "valve.a", "valve.beta", "valve.u_neutral", "friction",
+               "cylinder.dead_volumes"),
               ("vessel", "cylinder_free", "cylinder_fixed")),
 }
 
@@ -1243,7 +1365,7 @@ def run_fit_cli(args):
         entries = None
         if stage == "cylinder" and orifice_undetermined is not None:
             # The cylinder tests visit table entries no orifice test does (near neutral); their
-            # b, a and beta are trained here, or nothing would: the joint stage does not train a.
+            # b, a and beta are trained here (with the friction they explain the cylinder signals).
             # (Training only the undetermined entries, A_eff included, was tried from
             # --start perturbed:1 and was worse: cylinder stage 44 046 against 30 437, joint
             # stage 137 743 against 127 190 after 3 iterations.)
@@ -1281,7 +1403,10 @@ def run_fit_cli(args):
                 f"({('filled from neighbouring entries of the table between visited entries, beyond them from the start and its neighbours corrections' if table_prior == 'table' else 'filled from the start table and its neighbours corrections') if stage == 'orifice' else 'held at their start values'}"
                 f"), e.g. {', '.join(res.undetermined[:4])}")
     log("simulating every test with the fitted parameters")
-    sims = simulate_tests(circuit, rec, [t for t in rec.tests if rec.tests[t].configuration != "cylinder_driven"], log=log)
+    ids_all = [t for t in rec.tests if rec.tests[t].configuration != "cylinder_driven"]
+    horizon = 0.5
+    init = estimate_initial_states(circuit, rec, ids_all, horizon=horizon, log=log)
+    sims = simulate_tests(circuit, rec, ids_all, log=log, initial_states=init)
     m = metrics(rec, sims)
     for tid in m:
         m[tid]["_heldout"] = tid in held
@@ -1289,6 +1414,11 @@ def run_fit_cli(args):
     doc["split"] = {"train": train, "heldout": held}
     doc["optimizer"]["start"] = args.start
     doc["optimizer"]["table_prior"] = table_prior
+    doc["metrics_initial_state"] = {
+        "method": "estimated", "horizon_s": horizon,
+        "doc": "metrics are of whole-test simulations from initial states estimated (Gauss-Newton, "
+               "parameters held) from each test's first horizon_s seconds; see "
+               "kneeid.fit.estimate_initial_states"}
     _write_json(out / "fit.json", doc)
     if not args.no_plots:
         (out / "plots").mkdir(exist_ok=True)

@@ -1,6 +1,7 @@
 """Identification: parametrisation, recovery of perturbed parameters on virtual-rig data,
 checkpoint and resume."""
 
+import dataclasses
 import sys
 
 import equinox as eqx
@@ -258,3 +259,30 @@ def test_initial_tables_keep_a_good_start_and_replace_a_far_one():
     assert float(new.valve.A_inlet.A_eff[k]) == pytest.approx(float(truth.valve.A_inlet.A_eff[k]), rel=0.03)
     # Paths without tests of their own are left alone.
     assert np.array_equal(np.asarray(new.valve.A_exhaust.A_eff), np.asarray(far.valve.A_exhaust.A_eff))
+
+
+def test_estimated_initial_states_keep_a_free_rod_simulation_at_the_noise_floor(monkeypatch):
+    """The first recorded sample carries sensor noise into the state; on a free rod the
+    position is an integrator and keeps that error for the whole test. Estimated from the first
+    0.5 s, the whole-test simulation of the true model comes down to the noise floor."""
+    from kneeid import rig as rig_mod
+    from kneeid.batch import measured
+    from kneeid.protocols import dynamic_protocols
+
+    fit_mod = sys.modules["kneeid.fit"]
+    for kind in ("pressure", "x", "F"):  # the true circuit below has no sensor offsets
+        monkeypatch.setitem(rig_mod.SENSORS, kind, dict(rig_mod.SENSORS[kind], offset=0.0))
+    protos = [dataclasses.replace(p, duration=2.5) for p in dynamic_protocols() if p.test_id == "free_rod_sine_2Hz"]
+    rec = VirtualRig(seed=5).record(protos, output_rate_hz=200.0)
+    truth, tid = thesis_circuit(), "free_rod_sine_2Hz"
+    init = fit_mod.estimate_initial_states(truth, rec, [tid])
+    first = fit_mod.metrics(rec, fit_mod.simulate_tests(truth, rec, [tid]))[tid]
+    est = fit_mod.metrics(rec, fit_mod.simulate_tests(truth, rec, [tid], initial_states=init))[tid]
+    y = measured(rec.tests[tid])
+    ratio = {k: est[k]["mae"] / (np.sqrt(2 / np.pi) * noise_level(y[k])) for k in y}
+    ratio_first = {k: first[k]["mae"] / (np.sqrt(2 / np.pi) * noise_level(y[k])) for k in y}
+    assert ratio["x"] < 1.3, (ratio, ratio_first)
+    assert ratio_first["x"] > 1.5 * ratio["x"], (ratio, ratio_first)
+    for k in ("p_A", "p_B"):
+        assert ratio[k] < 1.3 and ratio[k] <= 1.05 * ratio_first[k], (ratio, ratio_first)
+    assert init[tid].shape == (4,) and np.all(np.isfinite(init[tid]))

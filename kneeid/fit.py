@@ -1338,7 +1338,8 @@ def run_fit_cli(args):
 
         circuit = eqx.tree_at(lambda c: c.effects, circuit, (SensorOffsets(),))
         extra_groups = ("effects",)
-    log = lambda s: print(s, flush=True)
+    t_run = time.time()
+    log = lambda s: print(f"[{time.time() - t_run:6.0f} s] {s}", flush=True)
     log(f"kneeid fit {args.file}: {len(train)} training tests, {len(held)} held out")
     stages_run, trained, states = [], set(), {}
     orifice_undetermined = None
@@ -1436,8 +1437,9 @@ def run_fit_cli(args):
 
 
 def perturb(circuit: Circuit, seed: int) -> Circuit:
-    """Start far from the truth (issue 4's recovery test): every table entry x U(0.5, 1.5)
-    (A_eff, and b, a, beta clipped to their Table 4.2 bounds), friction x U(0.5, 2), dead
+    """Start far from the truth (issue 4's recovery test): every open table entry x U(0.5, 1.5)
+    (A_eff, and b, a, beta clipped to their Table 4.2 bounds; closed entries keep A_eff = 0 and
+    the closed convention b = P_cr, a = 1, beta = 0.5), friction x U(0.5, 2), dead
     volumes x U(0.5, 2). The b, a, beta draws come after the others, so a seed gives the same
     A_eff, friction and dead volumes as before they were added."""
     rng = np.random.default_rng(seed)
@@ -1453,8 +1455,11 @@ def perturb(circuit: Circuit, seed: int) -> Circuit:
         c = eqx.tree_at(lambda cc, n=n: getattr(cc.cylinder, n), c, jnp.asarray(float(getattr(c.cylinder, n)) * rng.uniform(0.5, 2.0)))
     box = {"b": Parametrisation._BOX["clip_b"], "a": Parametrisation._BOX["clip_a"], "beta": Parametrisation._BOX["clip01"]}
     for p in PATHS:
+        open_ = np.asarray(getattr(c.valve, p).A_eff) > 0
         for f, (lo, hi) in box.items():
             v = np.asarray(getattr(getattr(c.valve, p), f))
-            new = np.clip(v * rng.uniform(0.5, 1.5, v.shape), lo, hi)
+            # A closed entry holds the tables' convention for "no orifice" (b = P_cr, a = 1,
+            # beta = 0.5, OrificeTable.closed), not a parameter: it is kept, as A_eff = 0 is.
+            new = np.where(open_, np.clip(v * rng.uniform(0.5, 1.5, v.shape), lo, hi), v)
             c = eqx.tree_at(lambda cc, p=p, f=f: getattr(getattr(cc.valve, p), f), c, jnp.asarray(new))
     return c

@@ -286,3 +286,24 @@ def test_estimated_initial_states_keep_a_free_rod_simulation_at_the_noise_floor(
     for k in ("p_A", "p_B"):
         assert ratio[k] < 1.3 and ratio[k] <= 1.05 * ratio_first[k], (ratio, ratio_first)
     assert init[tid].shape == (4,) and np.all(np.isfinite(init[tid]))
+
+
+def test_perturbed_start_scales_open_entries_and_keeps_the_closed_convention():
+    from kneeid.fit import perturb
+    from kneeid.valve import PATHS
+
+    truth = thesis_circuit()
+    far, again = perturb(truth, 1), perturb(truth, 1)
+    moved = 0
+    for p in PATHS:
+        t, f = getattr(truth.valve, p), getattr(far.valve, p)
+        open_ = np.asarray(t.A_eff) > 0
+        ratio = np.asarray(f.A_eff)[open_] / np.asarray(t.A_eff)[open_]
+        assert np.all((ratio >= 0.5) & (ratio <= 1.5)) and np.std(ratio) > 0.1
+        for k in ("A_eff", "b", "a", "beta"):
+            # Closed entries hold the convention of no orifice (b = P_cr, a = 1, beta = 0.5), which
+            # the interpolation towards the first open entry uses: not a parameter to perturb.
+            assert np.array_equal(np.asarray(getattr(f, k))[~open_], np.asarray(getattr(t, k))[~open_]), (p, k)
+            moved += int(np.sum(np.asarray(getattr(f, k))[open_] != np.asarray(getattr(t, k))[open_]))
+        assert np.array_equal(np.asarray(f.b), np.asarray(getattr(again.valve, p).b))
+    assert moved > 0.8 * 4 * sum(int(np.sum(np.asarray(getattr(truth.valve, p).A_eff) > 0)) for p in PATHS)

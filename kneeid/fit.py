@@ -1343,6 +1343,7 @@ def run_fit_cli(args):
     log(f"kneeid fit {args.file}: {len(train)} training tests, {len(held)} held out")
     stages_run, trained, states = [], set(), {}
     orifice_undetermined = None
+    replaced = set(PATHS)  # paths whose start tables the data did not keep (all, without init_tables)
     for stage in (args.train or ["orifice", "cylinder", "joint"]):
         groups, confs = STAGES[stage]
         groups = tuple(groups) + extra_groups
@@ -1361,12 +1362,17 @@ def run_fit_cli(args):
         if stage == "orifice" and getattr(args, "init_tables", "best") == "best":
             log("stage init_tables: start or classic per-test tables, per path, by their own tests")
             circuit, init_report = initial_tables(circuit, rec, ids, log=log)
+            replaced = {p for p, r in init_report.items() if r["choice"] == "classic"}
             stages_run.append({"stage": "init_tables", "groups": ["valve.A_eff", "valve.b", "valve.a", "valve.beta"],
                                "tests": ids, "iterations": 0, "converged": True, "seconds": 0.0, "report": init_report})
         entries = None
-        if stage == "cylinder" and orifice_undetermined is not None:
-            # The cylinder tests visit table entries no orifice test does (near neutral); their
-            # b, a and beta are trained here (with the friction they explain the cylinder signals).
+        if stage == "cylinder" and orifice_undetermined is not None and replaced:
+            # The cylinder tests visit table entries no orifice test does (near neutral); where a
+            # path's start tables were replaced (a far start), their b, a and beta are trained
+            # here (with the friction they explain the cylinder signals; from perturbed:1
+            # without them the stage stalled at 2.6e6, session 7). A start the data kept is
+            # kept there until the joint stage (it costs 2x per iteration here: 60 s against
+            # 27 s on the bundled data).
             # (Training only the undetermined entries, A_eff included, was tried from
             # --start perturbed:1 and was worse: cylinder stage 44 046 against 30 437, joint
             # stage 137 743 against 127 190 after 3 iterations.)
@@ -1375,7 +1381,7 @@ def run_fit_cli(args):
                 if "[" not in name:  # a scalar (a sensor offset): not a table entry
                     continue
                 leaf, k = name.split("[")
-                if leaf.rsplit(".", 1)[1] in ("b", "a", "beta"):
+                if leaf.rsplit(".", 1)[1] in ("b", "a", "beta") and leaf.split(".")[1] in replaced:
                     entries.setdefault(leaf, np.zeros(len(circuit.valve.u_grid), bool))[int(k.rstrip("]"))] = True
             kinds = {leaf.rsplit(".", 1)[1] for leaf in entries}
             groups = groups + tuple(f"valve.{k}" for k in ("b", "a", "beta") if k in kinds)

@@ -15,7 +15,8 @@ from .flow import (DISCHARGE_COEFFICIENTS, FLOW_FUNCTIONS, AbstractDischargeCoef
 from .friction import AbstractFriction, StribeckBranch, StribeckFriction, thesis_friction
 from .tube import transport_delay, tube_volume
 from .recording import Recording, RecordingError, Test, read_recording, write_recording
-from .fit import FitResult, Parametrisation, SparseLM, fit, metrics, simulate_tests
+from .fit import (FitResult, Parametrisation, SparseLM, estimate_initial_states, fit, metrics,
+                  simulate_tests)
 from .classic import (choked_slope_area, exponential_discharge_area, fit_stribeck, friction_map,
                       initial_friction_from_map)
 from .compare import FlowComparison, compare_flow

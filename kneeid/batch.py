@@ -84,9 +84,13 @@ def _pad(x: np.ndarray, n: int, mode: str) -> np.ndarray:
     return np.concatenate([x, np.full(n - x.shape[0], x[-1])])
 
 
-def stack(inputs: list[TestInputs]) -> tuple[TestInputs, np.ndarray]:
+def stack(inputs: list[TestInputs], hold_time: bool = False) -> tuple[TestInputs, np.ndarray]:
     """Pad a list of inputs of one configuration to common lengths and stack them for ``vmap``.
-    Returns (batched inputs, mask of shape (n_tests, N) with True on real samples)."""
+    Returns (batched inputs, mask of shape (n_tests, N) with True on real samples).
+
+    The sample times are padded on at the sampling interval (the solve runs on past the test
+    end), or with ``hold_time`` by repeating the last time: each test's solve then ends at its
+    own last sample and the padding costs only the saving of copies of its final state."""
     n = max(int(i.t.shape[0]) for i in inputs)
     k = max(int(i.u_hold.shape[0]) for i in inputs)
     padded, masks = [], []
@@ -96,7 +100,7 @@ def stack(inputs: list[TestInputs]) -> tuple[TestInputs, np.ndarray]:
         for name in TestInputs.__dataclass_fields__:
             v = np.asarray(getattr(i, name))
             if v.ndim == 1 and name in ("t",):
-                v = _pad(v, n, "time")
+                v = _pad(v, n, "edge" if hold_time else "time")
             elif v.ndim == 1 and name == "t_hold":
                 v = _pad(v, k, "time")
             elif v.ndim == 1 and name == "u_hold":

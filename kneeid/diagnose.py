@@ -44,7 +44,7 @@ import numpy as np
 from .batch import measured
 from .circuit import Circuit, thesis_circuit
 from .effects import LIBRARY, SensorOffsets, make_effect
-from .fit import (FIT_SETTINGS, Parametrisation, SparseLM, _sigmas, _write_json, make_windows, metrics,
+from .fit import (FIT_SETTINGS, Parametrisation, SparseLM, _sigmas, _write_json, chunk_windows, make_windows, metrics,
                   noise_level, simulate_tests)
 from .recording import Recording
 from .signals import moving_average
@@ -216,7 +216,7 @@ class _Fitter:
     def __init__(self, prob: _Problem, rec, ids, sigmas, window, window_states=True, pin_globals=False):
         self.prob = prob
         self.pin_globals = pin_globals
-        self.batches = make_windows(rec, ids, window, residual_rate=50.0)
+        self.batches = chunk_windows(make_windows(rec, ids, window, residual_rate=50.0), prob.base, FIT_SETTINGS)
         self.sigmas = sigmas
         self.window_states = window_states
         self._lm = {}

@@ -304,6 +304,9 @@ class WindowBatch:
     commands: list = dataclasses.field(default_factory=list)
     index: np.ndarray | None = None
     window_ids: list = dataclasses.field(default_factory=list)
+    #: False on padding windows (copies with an empty mask that fill the last chunk of
+    #: :func:`chunk_windows` to the common shape); None: every window is real.
+    real: np.ndarray | None = None
 
 
 def _window_tests(test, window: float | None, min_motion: float):
@@ -396,6 +399,44 @@ def make_windows(rec: Recording, test_ids, window: float | None = 1.0, residual_
         mask = mask & sub_mask
         batches.append(WindowBatch(conf, stacked, targets, mask, ids, cmds, window_ids=wids))
     return batches
+
+
+def chunk_windows(batches: list[WindowBatch], circuit: Circuit, settings: SolverSettings,
+                  size: int = 16) -> list[WindowBatch]:
+    """Split each batch of more than ``size`` windows into chunks of at most ``size`` windows of
+    similar cost (accepted solver steps of one simulation with ``circuit``), the last chunk
+    padded with empty-mask copies, so every chunk has one shape (one compilation).
+
+    A ``vmap``ped adaptive solve steps all its windows in lockstep until the slowest is done:
+    on the bundled data's 112 free-rod windows the step counts range from 107 to 3 672
+    (lockstep efficiency 0.27), and the forward-sensitivity Jacobian of the batch took 35 s
+    at once against 12 s in sorted chunks of 16 (8: 12.0 s, 32: 12.5 s)."""
+    out = []
+    for b in batches:
+        N = len(b.window_ids)
+        if N <= size:
+            out.append(b)
+            continue
+        size_b = -(-N // -(-N // size))  # as even as the chunk count allows: 68 -> 5 x 14
+        sim = _batched_simulator(b.configuration, settings)
+        take = lambda idx: jax.tree_util.tree_map(lambda x: x[idx], b.inputs)
+        pad = lambda idx: np.concatenate([idx, np.repeat(idx[-1:], size_b - len(idx))])
+        steps = np.zeros(N)
+        for i in range(0, N, size_b):
+            idx = np.arange(i, min(i + size_b, N))
+            n = np.asarray(sim(circuit, take(pad(idx))).num_steps)[:len(idx)]
+            steps[idx] = np.where(np.isfinite(n), n, np.inf)
+        order = np.argsort(steps, kind="stable")
+        for i in range(0, N, size_b):
+            real = order[i:i + size_b]
+            idx = pad(real)
+            is_real = np.arange(size_b) < len(real)
+            out.append(WindowBatch(
+                b.configuration, take(idx), {k: v[idx] for k, v in b.targets.items()},
+                b.mask[idx] & is_real[:, None], [b.test_ids[j] for j in idx],
+                [b.commands[j] for j in idx] if b.commands else [],
+                window_ids=[b.window_ids[j] for j in idx], real=is_real))
+    return out
 
 
 def _sigmas(rec: Recording, test_ids) -> dict:
@@ -567,45 +608,58 @@ def estimate_initial_states(circuit: Circuit, rec: Recording, test_ids, horizon:
 
 
 def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSettings(), log=None,
-                   devices=None, initial_states: dict | None = None) -> dict:
-    """Whole-test simulations (no windows): test id -> signals (NumPy). Tests of one
-    configuration whose lengths are within a factor 1.6 run as one padded, ``vmap``ped,
-    compiled batch (fewer compilations for a little wasted integration). With several
-    ``devices`` (default: all, when there is more than one) each batch is sharded across
-    them (:func:`kneeid.batch.shard`). ``initial_states`` (test id -> initial vector, e.g.
-    from :func:`estimate_initial_states`) replaces the first recorded sample as the start."""
-    groups = {}
+                   devices=None, initial_states: dict | None = None, chunk: int = 8) -> dict:
+    """Whole-test simulations (no windows): test id -> signals (NumPy).
+
+    The tests of one configuration are padded to the longest one's length with its last time
+    held (:func:`kneeid.batch.stack` ``hold_time``: each solve still ends at its own last
+    sample) and run as ``vmap``ped chunks of at most ``chunk`` tests whose durations are within
+    a factor 1.6, topped up with copies to a power-of-two width: a configuration compiles for a
+    few widths only, and a short test does not step in lockstep with a long one. (Batched by
+    length instead, the bundled data's 22 free-rod tests compiled five times.) With several ``devices`` (default: all, when there is more than one) each chunk is
+    sharded across them (:func:`kneeid.batch.shard`). ``initial_states`` (test id -> initial
+    vector, e.g. from :func:`estimate_initial_states`) replaces the first recorded sample."""
     by_conf = {}
     for tid in test_ids:
         by_conf.setdefault(rec.tests[tid].configuration, []).append(tid)
-    for conf, ids in by_conf.items():
-        ids = sorted(ids, key=lambda i: len(rec.tests[i]))
-        first = None
-        for tid in ids:
-            n = len(rec.tests[tid])
-            if first is None or n > 1.6 * first:
-                first = n
-            groups.setdefault((conf, first), []).append(tid)
     out = {}
     done = 0
-    for (conf, _), ids in sorted(groups.items()):
+    for conf, ids in sorted(by_conf.items()):
+        dur_of = lambda i: float(rec.tests[i].data["t"][-1] - rec.tests[i].data["t"][0])
+        ids = sorted(ids, key=dur_of)
+        dur = [dur_of(t) for t in ids]
         ins = [inputs_from_test(rec.tests[t]) for t in ids]
         if initial_states:
             ins = [eqx.tree_at(lambda i: i.initial, inp, jnp.asarray(initial_states[t], dtype=inp.initial.dtype))
                    if t in initial_states else inp for inp, t in zip(ins, ids)]
-        batch, _ = stack(ins)
-        if devices is not None or jax.device_count() > 1:
-            batch, _ = shard(batch, devices)
-        duration = float(jnp.max(batch.t[:, -1] - batch.t[:, 0]))
-        settings = dataclasses.replace(settings, max_steps=max(settings.max_steps, int(20_000 * duration)))
-        sims = _batched_simulator(conf, settings)(circuit, batch)
-        for k, tid in enumerate(ids):
-            n = len(rec.tests[tid])
-            out[tid] = {name: np.asarray(v[k])[:n] for name, v in sims.signals.items()}
-            out[tid]["_result"] = int(sims.result[k])
-        done += len(ids)
-        if log is not None:
-            log(f"  simulated {done}/{len(test_ids)} tests ({conf})")
+        # (a driven rod is solved on its sample grid, StepTo, which needs increasing times)
+        batch, _ = stack(ins, hold_time=conf != "cylinder_driven")
+        conf_settings = dataclasses.replace(settings, max_steps=max(settings.max_steps, int(20_000 * max(dur))))
+        sim = _batched_simulator(conf, conf_settings)
+        size = min(chunk, len(ids))
+        groups, first = [], None
+        for j, d in enumerate(dur):
+            if first is None or d > 1.6 * first or len(groups[-1]) == size:
+                groups.append([])
+                first = d
+            groups[-1].append(j)
+        for idx in map(np.asarray, groups):
+            # topped up to a power of two: a few shapes, at most 2x the width (a stiff 20 s
+            # free-rod test alone in an 8-wide chunk took 33 s against 18 s alone)
+            width = min(size, 1 << (len(idx) - 1).bit_length())
+            idx_p = np.concatenate([idx, np.repeat(idx[-1:], width - len(idx))])
+            part = jax.tree_util.tree_map(lambda x: x[idx_p], batch)
+            if devices is not None or jax.device_count() > 1:
+                part, _ = shard(part, devices)
+            sims = sim(circuit, part)
+            for k, j in enumerate(idx):
+                tid = ids[j]
+                n = len(rec.tests[tid])
+                out[tid] = {name: np.asarray(v[k])[:n] for name, v in sims.signals.items()}
+                out[tid]["_result"] = int(sims.result[k])
+            done += len(idx)
+            if log is not None:
+                log(f"  simulated {done}/{len(test_ids)} tests ({conf})")
     return out
 
 
@@ -673,35 +727,50 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
     settings = FIT_SETTINGS if settings is None else settings
     settings = dataclasses.replace(settings, adjoint="recursive" if optimizer == "adam" else "forward")
     batches = make_windows(rec, test_ids, window, residual_rate)
+    if optimizer == "sparse-lm":
+        batches = chunk_windows(batches, base, settings)
     sigmas = _sigmas(rec, test_ids)
     resid = jax.jit(residual_function(param, base, batches, sigmas, settings))
     theta = param.pack(base)
     history, it, t_start, lam, done, was_converged = [], 0, time.time(), 1.0, False, False
+    ck_names = None
     if checkpoint is not None and Path(checkpoint).exists():
         ck = np.load(checkpoint, allow_pickle=False)
         if list(ck["names"])[:len(param.names())] == param.names():
             theta, history, it = jnp.asarray(ck["theta"]), list(ck["history"]), int(ck["iterations"])
+            ck_names = [str(n) for n in ck["names"]]
             lam = float(ck["lam"]) if "lam" in ck else lam
             done = bool(ck["finished"]) if "finished" in ck else False
             was_converged = bool(ck["converged"]) if "converged" in ck else False
             log(f"resumed from {checkpoint} at iteration {it}{' (stage finished)' if done else ''}")
     loss = lambda th: 0.5 * float(jnp.sum(resid(th) ** 2))
     n_res = int(sum(b.mask.sum() * len(b.targets) for b in batches))
-    log(f"fit: {len(theta)} parameters, {n_res} residuals in {sum(len(b.test_ids) for b in batches)} windows "
-        f"({len(batches)} batches), optimizer {optimizer}")
+    n_win = sum(len(b.test_ids) if b.real is None else int(b.real.sum()) for b in batches)
+    log(f"fit: {len(theta)} parameters, {n_res} residuals in {n_win} windows ({len(batches)} batches), "
+        f"optimizer {optimizer}")
     converged = False
     if optimizer == "sparse-lm":
         lmz = SparseLM(param, base, batches, sigmas, settings, window_states, table_prior)
         P = len(param.names())
         init_states = np.array([float((window_init or {}).get(n, 0.0)) for n in lmz.local_names])
         full = jnp.concatenate([jnp.asarray(theta)[:P], jnp.asarray(init_states)])
-        if len(theta) == P + lmz.L:
-            full = jnp.asarray(theta)  # resumed with window states
+        if ck_names is not None and len(theta) > P:  # resumed with window states: matched by name
+            saved = dict(zip(ck_names[P:], np.asarray(theta)[P:]))
+            full = full.at[P:].set(jnp.asarray([saved.get(n, v) for n, v in zip(lmz.local_names, init_states)]))
         names = param.names() + lmz.local_names
         full, history, it, converged, _ = lmz.run(full, it if done else max_steps, log, checkpoint, names, history,
                                                   it, lam)
         converged = was_converged if done else converged
-        f, A, g = lmz.normal_equations(full, prior=False)
+        last = lmz.last_data
+        if last is None:  # no iteration ran (a finished stage resumed)
+            f, A, _ = lmz.normal_equations(full, prior=False)
+        else:
+            # J^T J from the last linearisation point (the end, or one accepted step before it:
+            # near the optimum Gauss-Newton's J hardly changes over a step) with the data loss
+            # at the end; saves one Jacobian evaluation per stage.
+            th_last, f, A = last
+            if not np.array_equal(th_last, np.asarray(full)):
+                f = lmz.loss(full) - lmz._prior(full)
         full = lmz.fill_from_prior(full, A)
         theta = full[:P]
         failures = lmz.failures
@@ -906,7 +975,7 @@ class SparseLM:
             dt = float(np.median(np.diff(np.asarray(b.inputs.t[0]))))
             sd = _state_prior_sd(b.configuration, sigmas, dt)
             for w, wid in enumerate(b.window_ids):
-                if window_states:
+                if window_states and (b.real is None or b.real[w]):
                     start = self.P + len(self.local_names)
                     rows.append(np.arange(start, start + n_loc))
                     self.local_names += [f"window_state[{wid}].{k}" for k in ("p1", "p2", "x", "v")[:n_loc]]
@@ -970,8 +1039,10 @@ class SparseLM:
         #: Windows still in the fit, per batch; a window whose solve fails (diffrax's result
         #: code, or a non-finite residual or Jacobian) at an accepted point is taken out and
         #: reported in :attr:`failures`, and the rest of the fit goes on.
-        self.active = [np.ones(len(b.window_ids), bool) for b in batches]
+        self.active = [np.ones(len(b.window_ids), bool) if b.real is None else np.asarray(b.real, bool).copy()
+                       for b in batches]
         self.failures: list[dict] = []
+        self.last_data = None
 
     def set_start(self, theta) -> None:
         """Centre the correction and pin priors on ``theta`` (P entries)."""
@@ -1048,13 +1119,6 @@ class SparseLM:
         jtj = np.zeros((P, P))
         jtr = np.zeros(P)
         total = 0.0
-        if prior:
-            total = self._prior(theta)
-            loc = slice(self.P, self.P + self.L)
-            jtj[loc, loc] += np.diag(self.prior_w)
-            jtr[loc] += self.prior_w * np.asarray(theta)[loc]
-            jtj[:self.P, :self.P] += self.Q
-            jtr[:self.P] += self.Q @ (np.asarray(theta)[:self.P] - self.theta0[:self.P]) + self._g_table
         for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
             r, J, codes = jac(te, self.base, self.sig, b.inputs, tg, mask, index, local)
             if te_r is not None:
@@ -1074,7 +1138,20 @@ class SparseLM:
             blocks = np.einsum("wni,wnj->wij", J, J)
             np.add.at(jtj, (idx[:, :, None], idx[:, None, :]), blocks)
             np.add.at(jtr, idx, np.einsum("wni,wn->wi", J, r))
-        return total, jtj[:-1, :-1], jtr[:-1]
+        jtj, jtr = jtj[:-1, :-1], jtr[:-1]
+        if residual_at is None:
+            #: The data's own (theta, loss, J^T J) at the last point linearised: the fit's
+            #: standard errors come from it instead of one more Jacobian evaluation after the
+            #: last step (on the bundled data that evaluation is 90 s of the joint stage).
+            self.last_data = (np.asarray(theta).copy(), total, jtj.copy())
+        if prior:
+            total += self._prior(theta)
+            loc = slice(self.P, self.P + self.L)
+            jtj[loc, loc] += np.diag(self.prior_w)
+            jtr[loc] += self.prior_w * np.asarray(theta)[loc]
+            jtj[:self.P, :self.P] += self.Q
+            jtr[:self.P] += self.Q @ (np.asarray(theta)[:self.P] - self.theta0[:self.P]) + self._g_table
+        return total, jtj, jtr
 
     def run(self, theta, max_steps, log, checkpoint=None, names=None, history=None, start_it=0, lam=1e-3,
             ftol=1e-4, xtol=1e-6, gtol=1e-8, max_tries=12):

@@ -307,3 +307,45 @@ def test_perturbed_start_scales_open_entries_and_keeps_the_closed_convention():
             moved += int(np.sum(np.asarray(getattr(f, k))[open_] != np.asarray(getattr(t, k))[open_]))
         assert np.array_equal(np.asarray(f.b), np.asarray(getattr(again.valve, p).b))
     assert moved > 0.8 * 4 * sum(int(np.sum(np.asarray(getattr(truth.valve, p).A_eff) > 0)) for p in PATHS)
+
+
+def test_windows_chunked_by_cost_give_the_same_loss_and_normal_equations():
+    """chunk_windows regroups windows into equal-shape chunks of similar solver cost (the last
+    padded with empty-mask copies); the fit's loss, gradient and J^T J must not change."""
+    from kneeid.protocols import dynamic_protocols
+
+    fit_mod = sys.modules["kneeid.fit"]
+    protos = [dataclasses.replace(p, duration=3.0) for p in dynamic_protocols() if p.test_id == "free_rod_sine_2Hz"]
+    rec = VirtualRig(seed=8).record(protos, output_rate_hz=200.0)
+    ids = list(rec.tests)
+    truth = thesis_circuit()
+    param = fit_mod.Parametrisation(truth, ("friction", "cylinder.dead_volumes"))
+    batches = fit_mod.make_windows(rec, ids, 0.25)
+    n_windows = sum(len(b.window_ids) for b in batches)
+    chunked = fit_mod.chunk_windows(batches, truth, fit_mod.FIT_SETTINGS, size=4)
+    assert n_windows > 8 and len(chunked) == -(-n_windows // 4)
+    assert len({(b.configuration, b.mask.shape) for b in chunked}) == 1
+    real = [w for b in chunked for w, r in zip(b.window_ids, b.real) if r]
+    assert sorted(real) == sorted(w for b in batches for w in b.window_ids)
+    for b in chunked:
+        assert not b.mask[~b.real].any()
+    # sorted by cost: each chunk's windows take no fewer steps than the previous chunk's
+    sim = fit_mod._batched_simulator("cylinder_free", fit_mod.FIT_SETTINGS)
+    steps = [np.asarray(sim(truth, b.inputs).num_steps)[b.real] for b in chunked]
+    assert all(a.max() <= b.min() for a, b in zip(steps[:-1], steps[1:]))
+    sig = fit_mod._sigmas(rec, ids)
+    theta = jnp.asarray(param.pack(truth)) * 1.02  # off the optimum: a gradient to compare
+    out = []
+    for bs in (batches, chunked):
+        lm = fit_mod.SparseLM(param, truth, bs, sig, fit_mod.FIT_SETTINGS)
+        assert lm.L == 4 * n_windows  # no window state for the padding
+        full = jnp.concatenate([theta, jnp.zeros(lm.L)])
+        f, A, g = lm.normal_equations(full)
+        # the same window-state names in another order: compare by name
+        names = param.names() + lm.local_names
+        perm = np.argsort(names)
+        out.append((f, lm.loss(full), A[np.ix_(perm, perm)], g[perm]))
+    (f1, l1, A1, g1), (f2, l2, A2, g2) = out
+    assert f2 == pytest.approx(f1, rel=1e-9) and l2 == pytest.approx(l1, rel=1e-9)
+    np.testing.assert_allclose(g2, g1, rtol=1e-7, atol=1e-9 * np.abs(g1).max())
+    np.testing.assert_allclose(A2, A1, rtol=1e-7, atol=1e-9 * np.abs(A1).max())

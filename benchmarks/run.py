@@ -11,7 +11,7 @@ same run. Writes ``benchmarks/results/report.json`` and ``report.md``.
 * rtf       -- real-time factor of simulating each configuration.
 * coldstart -- JIT compile time against run time; persistent compilation cache across processes.
 
-    python benchmarks/run.py [--only scipy gradient batching rtf coldstart] [--quick]
+    python benchmarks/run.py [--only scipy gradient batching rtf lockstep coldstart] [--quick]
 """
 
 import argparse
@@ -316,6 +316,42 @@ def bench_rtf(n_batch=64):
     return out
 
 
+def bench_lockstep():
+    """The fit's window Jacobians, all windows of a configuration in one vmapped batch against
+    the sorted, equal-shape chunks of :func:`kneeid.fit.chunk_windows` (a vmapped adaptive
+    solve steps its members in lockstep until the slowest is done)."""
+    from kneeid.effects import SensorOffsets
+    import equinox as eqx
+
+    from kneeid.fit import FIT_SETTINGS, SparseLM, _batched_simulator, _sigmas, chunk_windows, default_split
+
+    rec = read_recording(DATA)
+    train, _ = default_split(rec)
+    c = eqx.tree_at(lambda cc: cc.effects, thesis_circuit(), (SensorOffsets(),))
+    out = {}
+    for conf, groups in (("cylinder_free", ("friction", "cylinder.dead_volumes", "valve.A_eff", "effects")),
+                         ("vessel", ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "effects"))):
+        ids = [t for t in train if rec.tests[t].configuration == conf]
+        param = Parametrisation(c, groups)
+        whole = [b for b in make_windows(rec, ids, 1.0, 100.0) if len(b.window_ids) > 16][:1]
+        sig = _sigmas(rec, ids)
+        row = {"windows": len(whole[0].window_ids)}
+        for label, bs in (("one_batch", whole), ("sorted_chunks", chunk_windows(whole, c, FIT_SETTINGS))):
+            lm = SparseLM(param, c, bs, sig, FIT_SETTINGS)
+            th = jnp.asarray(lm.theta0)  # parameters and window states
+            lm.normal_equations(th)  # compile
+            row[f"{label}_normal_equations_s"] = _timeit(lambda: lm.normal_equations(th), repeats=2)
+            row[f"{label}_loss_s"] = _timeit(lambda: lm.loss(th), repeats=2)
+        sim = _batched_simulator(conf, FIT_SETTINGS)
+        n = np.asarray(sim(c, whole[0].inputs).num_steps)
+        row.update({"steps_min": int(n.min()), "steps_median": float(np.median(n)), "steps_max": int(n.max()),
+                    "lockstep_efficiency": float(n.sum() / (n.max() * len(n))),
+                    "speedup_normal_equations": row["one_batch_normal_equations_s"] / row["sorted_chunks_normal_equations_s"],
+                    "speedup_loss": row["one_batch_loss_s"] / row["sorted_chunks_loss_s"]})
+        out[conf] = row
+    return out
+
+
 _COLD = """
 import time, jax
 jax.config.update("jax_enable_x64", True)
@@ -385,6 +421,18 @@ def markdown(rep):
             b = (f"{v['batch']} | {v['batched_run_s']:.3f} | {v['batched_real_time_factor']:.0f}" if "batch" in v else " | | ")
             L.append(f"| {k} | {v['simulated_s']:.1f} | {v.get('steps', '')} | {v['run_s']:.4f} | {v['real_time_factor']:.0f} | {b} |")
         L.append("")
+    if "lockstep" in rep:
+        L += ["## Lockstep: one batch against cost-sorted chunks", "",
+              "The fit's 1 s windows of the bundled training tests, thesis circuit: loss and normal equations "
+              "(forward-sensitivity Jacobians) with all windows of a configuration in one vmapped batch, and in "
+              "`kneeid.fit.chunk_windows`'s chunks of at most 16 windows sorted by solver steps.", "",
+              "| configuration | windows | steps min / median / max | lockstep efficiency | normal equations, one batch / chunks (s) | speed-up | loss, one batch / chunks (s) | speed-up |",
+              "|---|---|---|---|---|---|---|---|"]
+        for k, v in rep["lockstep"].items():
+            L.append(f"| {k} | {v['windows']} | {v['steps_min']} / {v['steps_median']:.0f} / {v['steps_max']} | "
+                     f"{v['lockstep_efficiency']:.2f} | {v['one_batch_normal_equations_s']:.2f} / {v['sorted_chunks_normal_equations_s']:.2f} | "
+                     f"{v['speedup_normal_equations']:.2f}x | {v['one_batch_loss_s']:.2f} / {v['sorted_chunks_loss_s']:.2f} | {v['speedup_loss']:.2f}x |")
+        L.append("")
     if "coldstart" in rep:
         L += ["## Cold start", "", "| case | compile + first run (s) | run (s) | ratio |", "|---|---|---|---|"]
         for k, v in rep["coldstart"].items():
@@ -395,7 +443,7 @@ def markdown(rep):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="*", default=["rtf", "gradient", "batching", "coldstart", "scipy"])
+    ap.add_argument("--only", nargs="*", default=["rtf", "gradient", "batching", "lockstep", "coldstart", "scipy"])
     ap.add_argument("--quick", action="store_true", help="smaller problems (for a smoke test)")
     ap.add_argument("--scipy-budget", type=float, default=1200.0, help="seconds the SciPy reference may run")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
@@ -409,7 +457,7 @@ def main():
     rep.update({"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, "
                            f"{jax.devices()[0].platform}", "date": time.strftime("%Y-%m-%d %H:%M")})
     fns = {"rtf": lambda: bench_rtf(16 if a.quick else 64), "gradient": bench_gradient, "batching": lambda: bench_batching(a.quick),
-           "coldstart": bench_coldstart, "scipy": lambda: bench_scipy(a.quick, a.scipy_budget)}
+           "lockstep": bench_lockstep, "coldstart": bench_coldstart, "scipy": lambda: bench_scipy(a.quick, a.scipy_budget)}
     for k in a.only:
         print(f"benchmark {k} ...", flush=True)
         rep[k] = fns[k]()

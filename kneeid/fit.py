@@ -614,9 +614,9 @@ def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSe
     The tests of one configuration are padded to the longest one's length with its last time
     held (:func:`kneeid.batch.stack` ``hold_time``: each solve still ends at its own last
     sample) and run as ``vmap``ped chunks of at most ``chunk`` tests whose durations are within
-    a factor 1.6, topped up with copies to a power-of-two width: a configuration compiles for a
-    few widths only, and a short test does not step in lockstep with a long one. (Batched by
-    length instead, the bundled data's 22 free-rod tests compiled five times.) With several ``devices`` (default: all, when there is more than one) each chunk is
+    a factor 1.6: a configuration compiles once per distinct chunk width, and a short test does
+    not step in lockstep with a long one. (Batched by length instead, the bundled data's 22
+    free-rod tests compiled five times.) With several ``devices`` (default: all, when there is more than one) each chunk is
     sharded across them (:func:`kneeid.batch.shard`). ``initial_states`` (test id -> initial
     vector, e.g. from :func:`estimate_initial_states`) replaces the first recorded sample."""
     by_conf = {}
@@ -644,11 +644,10 @@ def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSe
                 first = d
             groups[-1].append(j)
         for idx in map(np.asarray, groups):
-            # topped up to a power of two: a few shapes, at most 2x the width (a stiff 20 s
-            # free-rod test alone in an 8-wide chunk took 33 s against 18 s alone)
-            width = min(size, 1 << (len(idx) - 1).bit_length())
-            idx_p = np.concatenate([idx, np.repeat(idx[-1:], width - len(idx))])
-            part = jax.tree_util.tree_map(lambda x: x[idx_p], batch)
+            # Each group at its own width (one compilation per distinct width): topped up,
+            # the six stiff 50 s friction tests took 91 s 8 wide against 49 s 6 wide, and a
+            # 20 s one 33 s 8 wide against 18 s alone.
+            part = jax.tree_util.tree_map(lambda x: x[idx], batch)
             if devices is not None or jax.device_count() > 1:
                 part, _ = shard(part, devices)
             sims = sim(circuit, part)

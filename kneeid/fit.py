@@ -616,9 +616,10 @@ def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSe
     sample) and run as ``vmap``ped chunks of at most ``chunk`` tests whose durations are within
     a factor 1.6: a configuration compiles once per distinct chunk width, and a short test does
     not step in lockstep with a long one. (Batched by length instead, the bundled data's 22
-    free-rod tests compiled five times.) With several ``devices`` (default: all, when there is more than one) each chunk is
-    sharded across them (:func:`kneeid.batch.shard`). ``initial_states`` (test id -> initial
-    vector, e.g. from :func:`estimate_initial_states`) replaces the first recorded sample."""
+    free-rod tests compiled five times.) With several ``devices`` (default: all, when there
+    is more than one) each chunk is sharded across them (:func:`kneeid.batch.shard`).
+    ``initial_states`` (test id -> initial vector, e.g. from :func:`estimate_initial_states`)
+    replaces the first recorded sample."""
     by_conf = {}
     for tid in test_ids:
         by_conf.setdefault(rec.tests[tid].configuration, []).append(tid)

@@ -131,3 +131,43 @@ def shard(batch, devices=None):
         batch = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], m - n, axis=0)]), batch)
     sharding = NamedSharding(Mesh(np.asarray(devices), ("tests",)), PartitionSpec("tests"))
     return jax.device_put(batch, sharding), n
+
+
+def over_devices(fn, in_axes):
+    """Wrap a ``vmap``ped function so that its batch is split across devices, each device
+    running its share as its own ``vmap`` (:func:`jax.shard_map` over a one-axis mesh).
+
+    ``in_axes`` are the ``vmap``'s (0: batched, ``None``: the same for every member); every
+    output has the batch as leading axis. The wrapper takes ``devices=`` (default: this
+    process's local devices): with one device it calls ``fn`` itself; otherwise it pads the
+    batch by repeating its last member up to a multiple of the device count and slices the
+    padding off the outputs. Unlike a sharded input to a plain ``jit`` (:func:`shard`), whose
+    partitioned while loop steps all devices' members in lockstep and synchronises them every
+    step, each device here solves its own members until they are done: on two host-CPU
+    devices of this 2-core machine the Jacobian of the bundled data's 112 free-rod windows
+    took 3.1 s, 6.3 s on one device and 8.5 s as a sharded ``jit``. On CPU, ask for one
+    device per core with ``jax.config.update("jax_num_cpu_devices", n)`` before JAX starts
+    (the CLI does this)."""
+    from jax.sharding import Mesh, PartitionSpec
+
+    compiled = {}
+
+    def call(*args, devices=None):
+        devices = tuple(jax.local_devices() if devices is None else devices)
+        if len(devices) == 1:
+            return fn(*args)
+        n_dev = len(devices)
+        n = next(int(jax.tree_util.tree_leaves(a)[0].shape[0]) for a, ax in zip(args, in_axes) if ax == 0)
+        m = -(-n // n_dev) * n_dev
+        if m != n:
+            grow = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], m - n, axis=0)])
+            args = tuple(jax.tree_util.tree_map(grow, a) if ax == 0 else a for a, ax in zip(args, in_axes))
+        if devices not in compiled:
+            specs = tuple(PartitionSpec("tests") if ax == 0 else PartitionSpec() for ax in in_axes)
+            compiled[devices] = jax.jit(jax.shard_map(fn, mesh=Mesh(np.asarray(devices), ("tests",)),
+                                                      in_specs=specs, out_specs=PartitionSpec("tests"),
+                                                      check_vma=False))
+        out = compiled[devices](*args)
+        return out if m == n else jax.tree_util.tree_map(lambda x: x[:n], out)
+
+    return call

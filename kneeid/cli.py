@@ -123,6 +123,9 @@ def cmd_compare_flow(args):
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="kneeid", description=__doc__.splitlines()[0])
+    p.add_argument("--cpu-devices", type=int, default=None,
+                   help="host CPU devices that batches are split across (default: one per core; "
+                        "ignored where XLA_FLAGS sets a host device count)")
     sub = p.add_subparsers(dest="command", required=True)
 
     g = sub.add_parser("generate", help="write a synthetic recording from the virtual rig")
@@ -208,6 +211,24 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _use_cpu_cores(n):
+    """One host CPU device per core, set before JAX starts its backend: XLA runs one
+    device's computation on one thread, and the fits' and simulations' batches are split
+    across the devices (:func:`kneeid.batch.over_devices`). A host device count already in
+    ``XLA_FLAGS`` wins; once the backend runs (a second ``main`` in one process) the count
+    stays what it was."""
+    import os
+
+    import jax
+
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    try:
+        jax.config.update("jax_num_cpu_devices", max(1, n or len(os.sched_getaffinity(0))))
+    except RuntimeError:  # the backend has started already
+        pass
+
+
 def main(argv=None):
     import jax
 
@@ -215,6 +236,7 @@ def main(argv=None):
     from .recording import RecordingError
 
     args = build_parser().parse_args(argv)
+    _use_cpu_cores(args.cpu_devices)
     try:
         args.func(args)
     except (RecordingError, FileExistsError, FileNotFoundError) as e:

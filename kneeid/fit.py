@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .batch import inputs_from_test, measured, shard, stack
+from .batch import inputs_from_test, measured, over_devices, stack
 from .circuit import SIGNALS, Circuit, SolverSettings, TestInputs, simulate_sensitivities
 from .gas import P_ATM, P_CR
 from .recording import Recording
@@ -418,6 +418,8 @@ def chunk_windows(batches: list[WindowBatch], circuit: Circuit, settings: Solver
             out.append(b)
             continue
         size_b = -(-N // -(-N // size))  # as even as the chunk count allows: 68 -> 5 x 14
+        n_dev = jax.local_device_count()
+        size_b = -(-size_b // n_dev) * n_dev  # each device an equal share (kneeid.batch.over_devices)
         sim = _batched_simulator(b.configuration, settings)
         take = lambda idx: jax.tree_util.tree_map(lambda x: x[idx], b.inputs)
         pad = lambda idx: np.concatenate([idx, np.repeat(idx[-1:], size_b - len(idx))])
@@ -490,7 +492,8 @@ def _batched_simulator(conf: str, settings: SolverSettings):
     key = (conf, settings.solver, settings.rtol, settings.atol, settings.dt0, settings.max_steps, settings.adjoint,
            settings.checkpoints)
     if key not in _SIMULATORS:
-        _SIMULATORS[key] = jax.jit(jax.vmap(lambda c, i: c.simulate(conf, i, settings), in_axes=(None, 0)))
+        _SIMULATORS[key] = over_devices(jax.jit(jax.vmap(lambda c, i: c.simulate(conf, i, settings),
+                                                         in_axes=(None, 0))), (None, 0))
     return _SIMULATORS[key]
 
 
@@ -514,7 +517,8 @@ def _initial_state_block(conf: str, names: tuple, settings: SolverSettings):
             J = jnp.concatenate([jnp.where(mask[:, None], jac[k] / sig[k], 0.0) for k in names])
             return res, J, sim.result
 
-        _INIT_FNS[key] = jax.jit(jax.vmap(block, in_axes=(0, None, 0, 0, 0, 0)))
+        axes = (0, None, 0, 0, 0, 0)
+        _INIT_FNS[key] = over_devices(jax.jit(jax.vmap(block, in_axes=axes)), axes)
     return _INIT_FNS[key]
 
 
@@ -616,8 +620,8 @@ def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSe
     sample) and run as ``vmap``ped chunks of at most ``chunk`` tests whose durations are within
     a factor 1.6: a configuration compiles once per distinct chunk width, and a short test does
     not step in lockstep with a long one. (Batched by length instead, the bundled data's 22
-    free-rod tests compiled five times.) With several ``devices`` (default: all, when there
-    is more than one) each chunk is sharded across them (:func:`kneeid.batch.shard`).
+    free-rod tests compiled five times.) With several ``devices`` (default: this process's
+    local devices) each chunk is split across them (:func:`kneeid.batch.over_devices`).
     ``initial_states`` (test id -> initial vector, e.g. from :func:`estimate_initial_states`)
     replaces the first recorded sample."""
     by_conf = {}
@@ -649,9 +653,7 @@ def simulate_tests(circuit: Circuit, rec: Recording, test_ids, settings=SolverSe
             # the six stiff 50 s friction tests took 91 s 8 wide against 49 s 6 wide, and a
             # 20 s one 33 s 8 wide against 18 s alone.
             part = jax.tree_util.tree_map(lambda x: x[idx], batch)
-            if devices is not None or jax.device_count() > 1:
-                part, _ = shard(part, devices)
-            sims = sim(circuit, part)
+            sims = sim(circuit, part, devices=devices)
             for k, j in enumerate(idx):
                 tid = ids[j]
                 n = len(rec.tests[tid])
@@ -913,8 +915,9 @@ def _window_functions(param, conf, settings, names, P):
         J = jnp.concatenate([jnp.where(mask[:, None], jac[k] / sig[k], 0.0) for k in names])
         return res, J, sim.result
 
-    fns = (jax.jit(jax.vmap(block, in_axes=(None, None, None, 0, 0, 0, 0, 0))),
-           jax.jit(jax.vmap(r, in_axes=(None, None, None, 0, 0, 0, 0))))
+    axes = (None, None, None, 0, 0, 0, 0, 0)
+    fns = (over_devices(jax.jit(jax.vmap(block, in_axes=axes)), axes),
+           over_devices(jax.jit(jax.vmap(r, in_axes=axes[:-1])), axes[:-1]))
     _WINDOW_FNS[key] = fns
     return fns
 

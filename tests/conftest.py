@@ -7,6 +7,9 @@ import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# Two host CPU devices, as the CLI uses on this 2-core machine (one per core): the fits' and
+# simulations' batches then run split across devices (kneeid.batch.over_devices).
+jax.config.update("jax_num_cpu_devices", 2)
 
 REAL_DATA = Path(__file__).resolve().parents[2] / "shared" / "real-data" / "zillen-seal-friction"
 

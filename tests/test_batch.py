@@ -35,3 +35,33 @@ def test_batch_shards_across_four_cpu_devices_and_matches_one_device():
     words = p.stdout.split()
     assert float(words[2]) < 1e-6  # Pa: sharded and single-device results agree
     assert words[4] == "4" and words[6] == "5" and words[8] == "8"
+
+
+def test_over_devices_splits_an_odd_batch_and_matches_one_device():
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from kneeid.batch import over_devices
+
+    assert jax.local_device_count() == 2  # tests/conftest.py
+    seen = []
+
+    def member(c, x, k):
+        return {"y": c * jnp.sin(x) + k, "n": jnp.sum(x)}
+
+    axes = (None, 0, 0)
+    batched = jax.jit(jax.vmap(member, in_axes=axes))
+
+    def fn(c, x, k):
+        seen.append(x.shape)  # traced under shard_map: the per-device share of the batch
+        return batched(c, x, k)
+    wrapped = over_devices(fn, axes)
+    x = jnp.arange(15.0).reshape(5, 3)
+    k = jnp.arange(5.0)
+    one = wrapped(2.0, x, k, devices=jax.local_devices()[:1])
+    two = wrapped(2.0, x, k)
+    assert two["y"].shape == (5, 3) and two["n"].shape == (5,)
+    np.testing.assert_allclose(np.asarray(two["y"]), np.asarray(one["y"]), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(two["n"]), np.arange(5) * 9.0 + 3.0, rtol=1e-15)
+    assert (3, 3) in seen  # 5 members padded to 6, three per device

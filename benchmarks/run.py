@@ -9,9 +9,11 @@ same run. Writes ``benchmarks/results/report.json`` and ``report.md``.
 * gradient  -- value-and-gradient of the full loss (reverse mode) over the loss alone.
 * batching  -- per-test cost of N tests in one vmapped call against N single calls.
 * rtf       -- real-time factor of simulating each configuration.
+* lockstep  -- the fit's window Jacobians in one vmapped batch against cost-sorted chunks.
+* devices   -- the same Jacobians on one host CPU device against one per core.
 * coldstart -- JIT compile time against run time; persistent compilation cache across processes.
 
-    python benchmarks/run.py [--only scipy gradient batching rtf lockstep coldstart] [--quick]
+    python benchmarks/run.py [--only scipy gradient batching rtf lockstep devices coldstart] [--quick]
 """
 
 import argparse
@@ -26,6 +28,10 @@ from pathlib import Path
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# One host CPU device per core, as the CLI: the fits' batches are split across them
+# (kneeid.batch.over_devices). The rtf, batching and gradient sections call plain jitted
+# functions, which run on the first device (one core).
+jax.config.update("jax_num_cpu_devices", len(os.sched_getaffinity(0)))
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -352,6 +358,45 @@ def bench_lockstep():
     return out
 
 
+def bench_devices():
+    """The fit's window Jacobians (the bundled training tests' free-rod and vessel windows,
+    cost-sorted chunks) on one host CPU device against all of them, each device solving its
+    share of every chunk (:func:`kneeid.batch.over_devices`)."""
+    from kneeid.effects import SensorOffsets
+    import equinox as eqx
+
+    from kneeid.fit import FIT_SETTINGS, SparseLM, _sigmas, chunk_windows, default_split
+
+    rec = read_recording(DATA)
+    train, _ = default_split(rec)
+    c = eqx.tree_at(lambda cc: cc.effects, thesis_circuit(), (SensorOffsets(),))
+    out = {}
+    for conf, groups in (("cylinder_free", ("friction", "cylinder.dead_volumes", "valve.A_eff", "effects")),
+                         ("vessel", ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "effects"))):
+        ids = [t for t in train if rec.tests[t].configuration == conf]
+        param = Parametrisation(c, groups)
+        batches = chunk_windows(make_windows(rec, ids, 1.0, 100.0), c, FIT_SETTINGS)
+        lm = SparseLM(param, c, batches, _sigmas(rec, ids), FIT_SETTINGS)
+        te = jnp.concatenate([jnp.asarray(lm.theta0), jnp.zeros(1)])
+        row = {"windows": sum(int(np.sum(b.real)) if b.real is not None else len(b.window_ids) for b in batches),
+               "chunks": len(batches), "devices": jax.local_device_count()}
+        results = {}
+        for label, devs in (("one_device", jax.local_devices()[:1]), ("all_devices", None)):
+            def run(devs=devs):
+                outs = []
+                for (jac, _res, tg, mask, index, local), b in zip(lm.fns, batches):
+                    outs.append(jac(te, c, lm.sig, b.inputs, tg, mask, index, local, devices=devs))
+                jax.block_until_ready(outs)
+                return outs
+            results[label] = run()  # compile
+            row[f"{label}_jacobians_s"] = _timeit(run, repeats=2)
+        row["max_abs_difference"] = float(max(np.max(np.abs(np.asarray(a[1]) - np.asarray(b[1])))
+                                              for a, b in zip(results["one_device"], results["all_devices"])))
+        row["speedup"] = row["one_device_jacobians_s"] / row["all_devices_jacobians_s"]
+        out[conf] = row
+    return out
+
+
 _COLD = """
 import time, jax
 jax.config.update("jax_enable_x64", True)
@@ -433,6 +478,17 @@ def markdown(rep):
                      f"{v['lockstep_efficiency']:.2f} | {v['one_batch_normal_equations_s']:.2f} / {v['sorted_chunks_normal_equations_s']:.2f} | "
                      f"{v['speedup_normal_equations']:.2f}x | {v['one_batch_loss_s']:.2f} / {v['sorted_chunks_loss_s']:.2f} | {v['speedup_loss']:.2f}x |")
         L.append("")
+    if "devices" in rep:
+        L += ["## Devices: one host CPU device against one per core", "",
+              "The fit's window Jacobians (forward sensitivities) of the bundled training tests' 1 s windows in "
+              "`chunk_windows`' chunks, thesis circuit, each chunk split across the devices by "
+              "`kneeid.batch.over_devices` (each device solves its share as its own vmap).", "",
+              "| configuration | windows | chunks | devices | one device (s) | all devices (s) | speed-up | max difference |",
+              "|---|---|---|---|---|---|---|---|"]
+        for k, v in rep["devices"].items():
+            L.append(f"| {k} | {v['windows']} | {v['chunks']} | {v['devices']} | {v['one_device_jacobians_s']:.2f} | "
+                     f"{v['all_devices_jacobians_s']:.2f} | {v['speedup']:.2f}x | {v['max_abs_difference']:.1e} |")
+        L.append("")
     if "coldstart" in rep:
         L += ["## Cold start", "", "| case | compile + first run (s) | run (s) | ratio |", "|---|---|---|---|"]
         for k, v in rep["coldstart"].items():
@@ -443,7 +499,7 @@ def markdown(rep):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="*", default=["rtf", "gradient", "batching", "lockstep", "coldstart", "scipy"])
+    ap.add_argument("--only", nargs="*", default=["rtf", "gradient", "batching", "lockstep", "devices", "coldstart", "scipy"])
     ap.add_argument("--quick", action="store_true", help="smaller problems (for a smoke test)")
     ap.add_argument("--scipy-budget", type=float, default=1200.0, help="seconds the SciPy reference may run")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
@@ -457,7 +513,7 @@ def main():
     rep.update({"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, "
                            f"{jax.devices()[0].platform}", "date": time.strftime("%Y-%m-%d %H:%M")})
     fns = {"rtf": lambda: bench_rtf(16 if a.quick else 64), "gradient": bench_gradient, "batching": lambda: bench_batching(a.quick),
-           "lockstep": bench_lockstep, "coldstart": bench_coldstart, "scipy": lambda: bench_scipy(a.quick, a.scipy_budget)}
+           "lockstep": bench_lockstep, "devices": bench_devices, "coldstart": bench_coldstart, "scipy": lambda: bench_scipy(a.quick, a.scipy_budget)}
     for k in a.only:
         print(f"benchmark {k} ...", flush=True)
         rep[k] = fns[k]()

@@ -179,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "whichever simulates that path's orifice tests better ('best', default), or the start's")
     f.add_argument("--max-steps", type=int, default=6, help="LM iterations per stage (the joint stage gets a third)")
     f.add_argument("--window", type=float, default=1.0, help="multiple-shooting window length (s)")
+    f.add_argument("--joint-window", type=float, default=None,
+                   help="the joint stage's window length (s; default: --window)")
     f.add_argument("--no-plots", action="store_true")
     f.add_argument("--no-friction-map", action="store_true",
                    help="do not start the friction from the quasi-static friction map (section 4.3.3)")

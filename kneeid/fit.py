@@ -1472,7 +1472,10 @@ def run_fit_cli(args):
         # The table smoothness prior (and its fill-in of unvisited entries) belongs to the stage
         # that identifies the tables; later stages start from complete tables and must not
         # re-smooth entries their own tests do not visit.
-        res = fit(circuit, rec, ids, groups, window=args.window,
+        # (From a far start, 1 s joint windows leave near-neutral entries wrong in a way their
+        # re-estimated states absorb; 5 s windows see it in the slow friction tests' p_B.)
+        joint_window = getattr(args, "joint_window", None) or args.window
+        res = fit(circuit, rec, ids, groups, window=joint_window if stage == "joint" else args.window,
                   max_steps=args.max_steps if stage != "joint" else max(1, args.max_steps // 3),
                   checkpoint=out / f"checkpoint_{stage}.npz", log=log, window_init=states,
                   table_prior=table_prior if stage == "orifice" else None, table_entries=entries)
@@ -1501,6 +1504,8 @@ def run_fit_cli(args):
     doc["split"] = {"train": train, "heldout": held}
     doc["optimizer"]["start"] = args.start
     doc["optimizer"]["table_prior"] = table_prior
+    doc["optimizer"]["window_s"] = args.window
+    doc["optimizer"]["joint_window_s"] = getattr(args, "joint_window", None) or args.window
     doc["metrics_initial_state"] = {
         "method": "estimated", "horizon_s": horizon,
         "doc": "metrics are of whole-test simulations from initial states estimated (Gauss-Newton, "

@@ -74,7 +74,7 @@ def test_killed_fit_resumes_to_the_same_result(tmp_path):
     write_recording(VirtualRig(seed=8).record(protos, output_rate_hz=200.0), rec)
     digest = hashlib.sha256(rec.read_bytes()).hexdigest()
     base = ["-m", "kneeid.cli", "fit", str(rec), "--train", "orifice", "--max-steps", "6", "--no-plots",
-            "--start", "perturbed:3"]
+            "--start", "perturbed:3", "--joint-window", "5"]
     ref = subprocess.run([sys.executable, *base, "--out", str(tmp_path / "ref")], capture_output=True, text=True,
                          timeout=600)
     assert ref.returncode == 0, ref.stderr
@@ -101,4 +101,5 @@ def test_killed_fit_resumes_to_the_same_result(tmp_path):
     assert a["parameters"] == b["parameters"]
     assert a["optimizer"]["iterations"] == b["optimizer"]["iterations"]
     assert a["metrics"] == b["metrics"]
+    assert (b["optimizer"]["window_s"], b["optimizer"]["joint_window_s"]) == (1.0, 5.0)
     assert hashlib.sha256(rec.read_bytes()).hexdigest() == digest

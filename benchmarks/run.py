@@ -31,7 +31,8 @@ jax.config.update("jax_enable_x64", True)
 # One host CPU device per core, as the CLI: the fits' batches are split across them
 # (kneeid.batch.over_devices). The rtf, batching and gradient sections call plain jitted
 # functions, which run on the first device (one core).
-jax.config.update("jax_num_cpu_devices", len(os.sched_getaffinity(0)))
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    jax.config.update("jax_num_cpu_devices", len(os.sched_getaffinity(0)))
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -390,8 +391,11 @@ def bench_devices():
                 return outs
             results[label] = run()  # compile
             row[f"{label}_jacobians_s"] = _timeit(run, repeats=2)
-        row["max_abs_difference"] = float(max(np.max(np.abs(np.asarray(a[1]) - np.asarray(b[1])))
-                                              for a, b in zip(results["one_device"], results["all_devices"])))
+        # Jacobian entries, relative to the largest of their chunk (the two compile the vmap at
+        # different widths, and the adaptive steps follow the last bits of the arithmetic)
+        row["max_relative_difference"] = float(max(
+            np.max(np.abs(np.asarray(a[1]) - np.asarray(b[1]))) / max(np.max(np.abs(np.asarray(a[1]))), 1e-300)
+            for a, b in zip(results["one_device"], results["all_devices"])))
         row["speedup"] = row["one_device_jacobians_s"] / row["all_devices_jacobians_s"]
         out[conf] = row
     return out
@@ -429,7 +433,12 @@ def bench_coldstart():
 def markdown(rep):
     L = ["# kneeid benchmarks", "", f"Machine: {rep['machine']}; {rep['date']}.", ""]
     if rep.get("dates"):
-        L += ["Sections measured: " + ", ".join(f"{k} {v}" for k, v in rep["dates"].items()) + ".", ""]
+        devs = rep.get("section_devices", {})
+        L += ["Sections measured: " + ", ".join(f"{k} {v}" + (f" ({devs[k]} CPU devices)" if k in devs else "")
+                                               for k, v in rep["dates"].items()) + ".", "",
+              "The rtf and batching sections are meant for one device (`XLA_FLAGS=--xla_force_host_platform_device_count=1 "
+              "python benchmarks/run.py --only rtf batching`): with two host devices configured the same single-device "
+              "calls ran ~30 % slower here (vessel RTF 108 against 153).", ""]
     if "scipy" in rep:
         s = rep["scipy"]
         sp = f"{s['speedup']:.1f}x" if s["speedup"] else f">= {s['speedup_lower_bound']:.1f}x (SciPy never reached kneeid's loss)"
@@ -483,11 +492,11 @@ def markdown(rep):
               "The fit's window Jacobians (forward sensitivities) of the bundled training tests' 1 s windows in "
               "`chunk_windows`' chunks, thesis circuit, each chunk split across the devices by "
               "`kneeid.batch.over_devices` (each device solves its share as its own vmap).", "",
-              "| configuration | windows | chunks | devices | one device (s) | all devices (s) | speed-up | max difference |",
+              "| configuration | windows | chunks | devices | one device (s) | all devices (s) | speed-up | max relative difference of J |",
               "|---|---|---|---|---|---|---|---|"]
         for k, v in rep["devices"].items():
             L.append(f"| {k} | {v['windows']} | {v['chunks']} | {v['devices']} | {v['one_device_jacobians_s']:.2f} | "
-                     f"{v['all_devices_jacobians_s']:.2f} | {v['speedup']:.2f}x | {v['max_abs_difference']:.1e} |")
+                     f"{v['all_devices_jacobians_s']:.2f} | {v['speedup']:.2f}x | {v.get('max_relative_difference', float('nan')):.1e} |")
         L.append("")
     if "coldstart" in rep:
         L += ["## Cold start", "", "| case | compile + first run (s) | run (s) | ratio |", "|---|---|---|---|"]
@@ -518,6 +527,7 @@ def main():
         print(f"benchmark {k} ...", flush=True)
         rep[k] = fns[k]()
         rep.setdefault("dates", {})[k] = time.strftime("%Y-%m-%d %H:%M")
+        rep.setdefault("section_devices", {})[k] = jax.local_device_count()
         print(json.dumps(rep[k], indent=1), flush=True)
         out.mkdir(parents=True, exist_ok=True)  # written after every section: partial results are kept
         for name, text in (("report.json", json.dumps(rep, indent=1)), ("report.md", markdown(rep))):

@@ -4,6 +4,7 @@ offsets, new supply ripple) -- that the fit never saw.
 
     python experiments/replicate_validation.py CHECKPOINT_JOINT.npz [...] [--seed 7] [--truth]
         [--replicate REP.h5] [--json OUT.json]
+    python experiments/replicate_validation.py --fill-check    # the held-out nodes' fill-in bound
 
 The default split holds out every fourth orifice test of a path, and a constant-command
 orifice test visits one node of its path's table only: no training test visits the held-out
@@ -66,6 +67,45 @@ def evaluate(circuit, rec, log=print) -> dict:
     return out
 
 
+def fill_check(log=print) -> dict:
+    """The bound on held-out orifice tests of the default split: with the *true* circuit and
+    only the held-out tests' table nodes set to the mean of their two true neighbours (all of
+    A_eff, b, a, beta), the whole-test p_vessel of each held-out orifice test against the true
+    one (same estimated initial states), as mean |error| / sigma and as the MAE / floor ratio
+    that error gives over white noise of the data's sigma."""
+    rec = read_recording(ROOT / "data" / "default.h5")
+    held = [t for t in default_split(rec)[1] if t.startswith("orifice")]
+    truth = thesis_circuit()
+    path_of = {("A", "charge"): "A_inlet", ("A", "discharge"): "A_exhaust", ("B", "charge"): "B_inlet",
+               ("B", "discharge"): "B_exhaust"}
+    grid = np.asarray(truth.valve.u_grid)
+    c = truth
+    for t in held:
+        _, ch, kind, level = t.split("_")
+        k = int(np.argmin(np.abs(grid - float(level.replace("p", ".")))))
+        for f in ("A_eff", "b", "a", "beta"):
+            get = lambda cc, path=path_of[(ch, kind)], f=f: getattr(getattr(cc.valve, path), f)
+            v = np.asarray(get(c)).copy()
+            v[k] = 0.5 * (v[k - 1] + v[k + 1])
+            c = eqx.tree_at(get, c, jnp.asarray(v))
+    init = estimate_initial_states(truth, rec, held)
+    s0 = simulate_tests(truth, rec, held, initial_states=init)
+    s1 = simulate_tests(c, rec, held, initial_states=init)
+    rng = np.random.default_rng(0)
+    out = {}
+    for t in held:
+        sig = noise_level(measured(rec.tests[t])["p_vessel"])
+        e = s1[t]["p_vessel"] - s0[t]["p_vessel"]
+        n = rng.normal(0.0, sig, (200, len(e)))
+        out[t] = (float(np.mean(np.abs(e)) / sig), float(np.mean(np.abs(n + e)) / np.mean(np.abs(n))))
+    log("held-out orifice tests, true tables with their nodes filled from the neighbours: mean |e| / sigma, "
+        "MAE / floor over white noise")
+    for t, (a, b) in sorted(out.items(), key=lambda kv: -kv[1][1]):
+        log(f"  {t:28s} {a:8.2f} {b:8.2f}")
+    log(f"above 1.2x: {sum(b > 1.2 for _, b in out.values())} of {len(out)}")
+    return out
+
+
 def summary(label, r, held):
     lines = [f"{label}:"]
     for part, keep in (("training tests' replicates", lambda t: t not in held), ("held-out tests' replicates", lambda t: t in held)):
@@ -86,7 +126,11 @@ def main():
     ap.add_argument("--truth", action="store_true", help="also evaluate the rig's own circuit")
     ap.add_argument("--replicate", help="where to keep the generated recording (reused if it exists)")
     ap.add_argument("--json", help="write the per-test ratios here")
+    ap.add_argument("--fill-check", action="store_true", help="only the held-out nodes' fill-in bound (fill_check)")
     a = ap.parse_args()
+    if a.fill_check:
+        fill_check()
+        return
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(a.replicate) if a.replicate else Path(tmp) / "replicate.h5"
         if not path.exists():

@@ -31,8 +31,9 @@ jax.config.update("jax_enable_x64", True)
 # One host CPU device per core, as the CLI: the fits' batches are split across them
 # (kneeid.batch.over_devices). The rtf, batching and gradient sections call plain jitted
 # functions, which run on the first device (one core).
-if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    jax.config.update("jax_num_cpu_devices", len(os.sched_getaffinity(0)))
+from kneeid.batch import use_cpu_cores  # noqa: E402
+
+use_cpu_cores()  # one host CPU device per core, before JAX starts its backend
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402

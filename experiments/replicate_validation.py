@@ -35,7 +35,9 @@ from pathlib import Path
 import jax
 
 jax.config.update("jax_enable_x64", True)
-jax.config.update("jax_num_cpu_devices", len(__import__("os").sched_getaffinity(0)))
+from kneeid.batch import use_cpu_cores  # noqa: E402
+
+use_cpu_cores()  # one host CPU device per core, before JAX starts its backend
 
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

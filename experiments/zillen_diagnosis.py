@@ -17,6 +17,9 @@ from pathlib import Path
 import jax
 
 jax.config.update("jax_enable_x64", True)
+from kneeid.batch import use_cpu_cores  # noqa: E402
+
+use_cpu_cores()  # one host CPU device per core, before JAX starts its backend
 
 from kneeid.diagnose import diagnose  # noqa: E402
 from kneeid.importers import import_zillen  # noqa: E402

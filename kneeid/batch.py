@@ -133,6 +133,22 @@ def shard(batch, devices=None):
     return jax.device_put(batch, sharding), n
 
 
+def use_cpu_cores(n: int | None = None) -> None:
+    """Ask JAX for ``n`` host CPU devices (default: one per core this process may run on),
+    to be called at an entry point before JAX starts its backend (as float64 is): XLA runs one
+    CPU device's computation on one thread, and :func:`over_devices` splits the batches across
+    the devices. A host device count already in ``XLA_FLAGS`` wins; once the backend has
+    started the count stays what it was."""
+    import os
+
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    try:
+        jax.config.update("jax_num_cpu_devices", max(1, n or len(os.sched_getaffinity(0))))
+    except RuntimeError:  # the backend has started already
+        pass
+
+
 def over_devices(fn, in_axes):
     """Wrap a ``vmap``ped function so that its batch is split across devices, each device
     running its share as its own ``vmap`` (:func:`jax.shard_map` over a one-axis mesh).
@@ -146,8 +162,7 @@ def over_devices(fn, in_axes):
     step, each device here solves its own members until they are done: on two host-CPU
     devices of this 2-core machine the Jacobian of the bundled data's 112 free-rod windows
     took 3.1 s, 6.3 s on one device and 8.5 s as a sharded ``jit``. On CPU, ask for one
-    device per core with ``jax.config.update("jax_num_cpu_devices", n)`` before JAX starts
-    (the CLI does this)."""
+    device per core with :func:`use_cpu_cores` before JAX starts (the CLI does this)."""
     from jax.sharding import Mesh, PartitionSpec
 
     compiled = {}

@@ -213,24 +213,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _use_cpu_cores(n):
-    """One host CPU device per core, set before JAX starts its backend: XLA runs one
-    device's computation on one thread, and the fits' and simulations' batches are split
-    across the devices (:func:`kneeid.batch.over_devices`). A host device count already in
-    ``XLA_FLAGS`` wins; once the backend runs (a second ``main`` in one process) the count
-    stays what it was."""
-    import os
-
-    import jax
-
-    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
-        return
-    try:
-        jax.config.update("jax_num_cpu_devices", max(1, n or len(os.sched_getaffinity(0))))
-    except RuntimeError:  # the backend has started already
-        pass
-
-
 def main(argv=None):
     import jax
 
@@ -238,7 +220,9 @@ def main(argv=None):
     from .recording import RecordingError
 
     args = build_parser().parse_args(argv)
-    _use_cpu_cores(args.cpu_devices)
+    from .batch import use_cpu_cores
+
+    use_cpu_cores(args.cpu_devices)
     try:
         args.func(args)
     except (RecordingError, FileExistsError, FileNotFoundError) as e:

@@ -56,6 +56,7 @@ def test_over_devices_splits_an_odd_batch_and_matches_one_device():
     def fn(c, x, k):
         seen.append(x.shape)  # traced under shard_map: the per-device share of the batch
         return batched(c, x, k)
+
     wrapped = over_devices(fn, axes)
     x = jnp.arange(15.0).reshape(5, 3)
     k = jnp.arange(5.0)

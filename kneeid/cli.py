@@ -204,9 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--alpha", type=float, default=1e-3, help="level of the acceptance tests")
     d.add_argument("--max-steps", type=int, default=20, help="LM iterations of the nominal fit")
     d.add_argument("--candidate-steps", type=int, default=8, help="LM iterations of each candidate fit")
-    d.add_argument("--profile-steps", type=int, default=2,
-                   help="LM iterations re-fitting the nominal parameters at each magnitude of a candidate's start "
-                        "profile (0: start from the probe or the score estimate only)")
+    d.add_argument("--profile-steps", type=int, default=8,
+                   help="most LM iterations re-fitting the nominal parameters at each magnitude of a candidate's "
+                        "start profile, warm-started along the profile's ray (0: no re-fit)")
     d.add_argument("--no-plots", action="store_true")
     d.add_argument("--force", action="store_true", help="replace an existing report")
     d.set_defaults(func=cmd_diagnose)

@@ -53,8 +53,9 @@ from .signals import moving_average
 #: quantities; u_neutral is held: freeing it is the valve_null_offset candidate).
 NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.beta", "friction", "cylinder.dead_volumes", "effects")
 _PIN = 1e12
-#: Start of a candidate's fit: its probe magnitude times these factors, each with the nuisance
-#: parameters re-fitted (magnitude held) before the best is released (see ``fit_combo``).
+#: Start of a candidate's fit: its probe magnitude times these factors (and its score estimate
+#: times the first three), each with the nuisance parameters re-fitted, magnitude held, before
+#: the best is released (:func:`profile_start`).
 PROFILE_FACTORS = (1.0, 2.0, 4.0, 8.0)
 SIGNAL_UNITS = {"p_vessel": "Pa", "p_A": "Pa", "p_B": "Pa", "x": "m", "F": "N"}
 
@@ -459,8 +460,62 @@ def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candida
 
 # ----------------------------------------------------------------------------- the pipeline
 
+def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, over, steps: int,
+                  log=print) -> list:
+    """Profile of a candidate's magnitude, the start of its fit: list of dicts (start, loss,
+    theta, states, parameters), the first the null (theta of ``cp``'s base circuit, the
+    control fit, with its window ``states``).
+
+    The nominal fit has absorbed what it could of the effect into the nuisance parameters (a
+    frictional lag into the Stribeck curve, say), so at those values the effect at its true
+    magnitude makes the fit worse and a local search from a small probe stays small (measured
+    on a 30 ms lag: 6 steps from 10 ms -> 5 ms). So the magnitude is walked along two rays from
+    the null -- the library probe's (x 1, 2, 4, 8) and the score step's linearised ``estimate``
+    (theta of the candidate's entries; x 1, 2, 4) -- each point with the nuisance parameters
+    re-fitted for up to ``steps`` LM iterations with the magnitude held, warm-started from the
+    previous point of its ray (continuation: re-fitting from the nominal values at every point
+    needs many more iterations; measured on a pressure-dependent friction at kappa 0.1, 2 held
+    iterations from the nominal values left the loss at 2.4x the null's, 9 took it 10 % below).
+    Beyond its first point a ray stops at the first point worse than both the previous one and
+    the null. Losses are over the windows ``over``."""
+    cls = LIBRARY[name]
+    idx = cp.effect_slices[name]
+    lo, hi = cp.param.bounds()
+    th_null = _theta_at(cp, {})
+    free = (name,)
+
+    def point(label, th, st):
+        L = float(tr.loss(th, st, free, over=over))
+        c = cp.param.unpack(jnp.asarray(th), cp.base)
+        log(f"    profile {name} {label:18s} loss {L:.1f}")
+        return {"start": label, "loss": L, "theta": th, "states": st,
+                "parameters": next(e.values() for e in c.effects if e.name == name)}
+
+    profile = [point("null", th_null, states)]
+    rays = [("probe", _theta_at(cp, {name: cls.probe})[idx] - th_null[idx], PROFILE_FACTORS),
+            ("score estimate", np.clip(np.asarray(estimate, float), lo[idx], hi[idx]) - th_null[idx],
+             PROFILE_FACTORS[:3])]
+    for ray, direction, factors in rays:
+        if not np.any(direction):
+            continue
+        prev = profile[0]
+        for f in factors:
+            th = np.asarray(prev["theta"]).copy()
+            th[idx] = th_null[idx] + f * direction
+            th = np.clip(th, lo, hi)
+            st = prev["states"]
+            if steps > 0:
+                th, st, _, _, _ = tr.run(th, st, free, steps, lambda s: None, hold=idx)
+            profile.append(point(f"{ray} x {f:g}", th, st))
+            if not np.isfinite(profile[-1]["loss"]) or (
+                    f != factors[0] and profile[-1]["loss"] > min(prev["loss"], profile[0]["loss"])):
+                break
+            prev = profile[-1]
+    return profile
+
+
 def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: int = 3, alpha: float = 1e-3,
-             max_steps: int = 20, candidate_steps: int = 8, profile_steps: int = 2, window: float = 1.0, log=print,
+             max_steps: int = 20, candidate_steps: int = 8, profile_steps: int = 8, window: float = 1.0, log=print,
              plots: bool = True, start: Circuit | None = None) -> dict:
     """Run the whole diagnosis on a recording; returns the report (and writes it, with
     figures and ``report.md``, to ``out`` when given). ``candidates``: effect names to
@@ -543,7 +598,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     phi = max(2.0 * L_nom / max(n_train, 1), 1e-12)
     phi_h = max(2.0 * L_held_nom / max(n_held, 1), 1e-12) if n_held else 1.0
     log("  nominal control fit (no candidate) for the same iterations")
-    th_c, st_c, _, _, _ = nom_train.run(th_n, states, (), candidate_steps, lambda s: None)
+    th_c, st_c, _, _, _ = nom_train.run(th_n, states, (), candidate_steps, lambda s: log("    " + s))
     L_held_ctrl = nom_held.heldout_loss(th_c) if nom_held else 0.0
     # Every model's loss is taken over the windows the control fit kept.
     ref = nom_train.windows()
@@ -560,41 +615,12 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # started at their probe magnitudes (several have no gradient at the null).
         cp = _problem(control, list(combo))
         tr = _Fitter(cp, rec, train, sigmas, window)
-        lo, hi = cp.param.bounds()
-        eff_idx = np.concatenate([cp.effect_slices[n] for n in combo])
         profile = []
         if len(combo) == 1:
-            # Profile start: the nominal fit has absorbed what it could of the effect into the
-            # nuisance parameters (a frictional lag into the Stribeck curve, say), so at those
-            # values the effect at its true magnitude makes the fit worse and a local search from
-            # a small probe stays small (measured on a 30 ms lag: 6 steps from 10 ms -> 5 ms).
-            # Magnitudes on a geometric grid from the probe, and the score step's linearised
-            # estimate, each with the nuisance parameters re-fitted for a few steps with the
-            # magnitude held; the fit starts from the best of these and the null (the control
-            # fit: an effect that moves the fit a lot at its probe may still be small).
             n = combo[0]
-            cls = LIBRARY[n]
-            grid = [(f"probe x {f:g}", _theta_at(cp, {n: {k: np.asarray(cls.null[k], float)
-                                                          + f * (np.asarray(v, float) - np.asarray(cls.null[k], float))
-                                                          for k, v in cls.probe.items()}}))
-                    for f in PROFILE_FACTORS]
-            est = _theta_at(cp, {})
-            est[eff_idx] = np.clip(np.asarray(by_name[n]["estimate"]), lo[eff_idx], hi[eff_idx])
-            grid.append(("score estimate", est))
-            grid.insert(0, ("null", _theta_at(cp, {})))  # the control fit itself: no held steps needed
-            for label, th_g in grid:
-                th_g = np.clip(th_g, lo, hi)
-                if profile_steps > 0 and label != "null":
-                    th_g, st_g, _, _, _ = tr.run(th_g, st_c, tuple(combo), profile_steps, lambda s: None, hold=eff_idx)
-                else:
-                    st_g = st_c
-                L_g = tr.loss(th_g, st_g, tuple(combo), over=ref)
-                c_g = cp.param.unpack(jnp.asarray(th_g), cp.base)
-                profile.append({"start": label, "loss": float(L_g), "theta": th_g, "states": st_g,
-                                "parameters": next(e.values() for e in c_g.effects if e.name == n)})
-                log(f"    profile {n} {label:16s} loss {L_g:.1f}")
+            profile = profile_start(tr, cp, n, st_c, by_name[n]["estimate"], ref, profile_steps, log)
             ok = [p for p in profile if np.isfinite(p["loss"])]
-            best = min(ok, key=lambda p: p["loss"]) if ok else {"theta": grid[0][1], "states": st_c}
+            best = min(ok, key=lambda p: p["loss"]) if ok else profile[0]
             th0, st0 = best["theta"], best["states"]
         else:
             # A pair starts from its members' own fits: one member's fit (nuisance parameters
@@ -604,7 +630,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             losses = [tr.loss(th_s, st_s, tuple(combo), over=ref) for th_s, st_s in starts]
             k_best = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
             th0, st0 = starts[k_best]
-        th, st, hist_c, it_c, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: None)
+        th, st, hist_c, it_c, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: log("    " + s))
         L = tr.loss(th, st, tuple(combo), over=ref)
         held_fitter = _Fitter(cp, rec, held, sigmas, window, pin_globals=True) if held else None
         Lh = held_fitter.heldout_loss(th, tuple(combo), over=ref_h) if held else L_held_ctrl
@@ -916,5 +942,5 @@ def run_diagnose_cli(args):
              plots=not args.no_plots)
 
 
-__all__ = ["diagnose", "diagnosis_split", "locate_mismatch", "regime", "score_candidates", "report_markdown",
+__all__ = ["diagnose", "diagnosis_split", "locate_mismatch", "regime", "score_candidates", "profile_start", "report_markdown",
            "NOMINAL_GROUPS"]

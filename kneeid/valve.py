@@ -13,6 +13,7 @@ import csv
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike
@@ -41,20 +42,25 @@ INTERP_CORNER = 5e-3
 
 
 def interp_c1(u: ArrayLike, grid: Array, values: Array, corner: float = INTERP_CORNER) -> Array:
-    """Linear interpolation of ``values`` on the uniform ``grid`` (clamped at its ends) with
-    each corner rounded by a quadratic over +-``corner`` around the node, so the result is C1
-    in ``u`` (and stays linear in ``values``). Away from the nodes it is exact linear
-    interpolation; at a node it differs from the table value by (m_r - m_l) corner / 4."""
+    """Linear interpolation of ``values`` (..., n) on the uniform ``grid`` (n,) (clamped at its
+    ends) with each corner rounded by a quadratic over +-``corner`` around the node, so the
+    result is C1 in ``u`` (and stays linear in ``values``). Away from the nodes it is exact
+    linear interpolation; at a node it differs from the table value by (m_r - m_l) corner / 4.
+    Leading axes of ``values`` are tables read at the same ``u`` (one index computation)."""
     u = jnp.asarray(u, dtype=float)
+    values = jnp.asarray(values)
     n = grid.shape[0]
     du = grid[1] - grid[0]
-    lin = jnp.interp(u, grid, values)
+    pos = jnp.clip((u - grid[0]) / du, 0.0, n - 1.0)
+    lo = jnp.clip(jnp.floor(pos).astype(int), 0, n - 2)
+    frac = pos - lo
+    lin = values[..., lo] * (1.0 - frac) + values[..., lo + 1] * frac
     k = jnp.clip(jnp.round((u - grid[0]) / du).astype(int), 0, n - 1)
-    slopes = jnp.diff(values) / du
-    m_l = jnp.where(k > 0, slopes[jnp.clip(k - 1, 0, n - 2)], 0.0)
-    m_r = jnp.where(k < n - 1, slopes[jnp.clip(k, 0, n - 2)], 0.0)
+    v_k = values[..., k]
+    m_l = jnp.where(k > 0, v_k - values[..., jnp.maximum(k - 1, 0)], 0.0) / du
+    m_r = jnp.where(k < n - 1, values[..., jnp.minimum(k + 1, n - 1)] - v_k, 0.0) / du
     s = u - grid[k]
-    rounded = values[k] + 0.5 * (m_l + m_r) * s + (m_r - m_l) / (4.0 * corner) * (s * s + corner**2)
+    rounded = v_k + 0.5 * (m_l + m_r) * s + (m_r - m_l) / (4.0 * corner) * (s * s + corner**2)
     return jnp.where(jnp.abs(s) < corner, rounded, lin)
 
 
@@ -70,7 +76,8 @@ class OrificeTable(eqx.Module):
     def at(self, u: ArrayLike, u_grid: Array) -> tuple[Array, Array, Array, Array]:
         """Parameters at command ``u`` (V): linear interpolation with C1-rounded corners
         (:func:`interp_c1`), clamped at the grid ends."""
-        return tuple(interp_c1(u, u_grid, v) for v in (self.A_eff, self.b, self.a, self.beta))
+        out = interp_c1(u, u_grid, jnp.stack([self.A_eff, self.b, self.a, self.beta]))
+        return out[0], out[1], out[2], out[3]
 
     @classmethod
     def closed(cls, n: int = len(U_GRID)) -> "OrificeTable":
@@ -101,20 +108,24 @@ class Valve(eqx.Module):
 
     def path_flow(self, path: str, u: ArrayLike, p_up: ArrayLike, p_down: ArrayLike) -> Array:
         """Signed mass flow (kg/s) from ``p_up``'s node to ``p_down``'s through one path."""
-        table = getattr(self, path)
+        return self._flow(getattr(self, path), u, p_up, p_down)
+
+    def _flow(self, table: OrificeTable, u, p_up, p_down) -> Array:
         area, b, a, beta = table.at(u - (self.u_neutral - self.u_nominal), self.u_grid)
         return orifice_mass_flow(self.flow, self.cd, area, p_up, p_down, b, a, beta)
 
     def channel_flows(self, channel: ArrayLike, u: ArrayLike, p_supply: ArrayLike,
                       p_chamber: ArrayLike, p_atm: ArrayLike = P_ATM) -> tuple[Array, Array]:
         """(inlet flow supply -> chamber, exhaust flow chamber -> atmosphere), kg/s, signed, for
-        channel 0 (A) or 1 (B). ``channel`` may be traced, so A and B tests batch together."""
-        inl_a = self.path_flow("A_inlet", u, p_supply, p_chamber)
-        exh_a = self.path_flow("A_exhaust", u, p_chamber, p_atm)
-        inl_b = self.path_flow("B_inlet", u, p_supply, p_chamber)
-        exh_b = self.path_flow("B_exhaust", u, p_chamber, p_atm)
-        is_a = jnp.asarray(channel) == 0
-        return jnp.where(is_a, inl_a, inl_b), jnp.where(is_a, exh_a, exh_b)
+        channel 0 (A) or 1 (B). ``channel`` may be traced, so A and B tests batch together:
+        the channel's tables are then selected before the two flows are evaluated."""
+        if isinstance(channel, (int, np.integer)):
+            inlet, exhaust = (self.A_inlet, self.A_exhaust) if channel == 0 else (self.B_inlet, self.B_exhaust)
+        else:
+            is_a = jnp.asarray(channel) == 0
+            pick = lambda ta, tb: jax.tree_util.tree_map(lambda x, y: jnp.where(is_a, x, y), ta, tb)
+            inlet, exhaust = pick(self.A_inlet, self.B_inlet), pick(self.A_exhaust, self.B_exhaust)
+        return self._flow(inlet, u, p_supply, p_chamber), self._flow(exhaust, u, p_chamber, p_atm)
 
 
 def _read_table_csv(path: Path) -> dict[str, dict[str, np.ndarray]]:

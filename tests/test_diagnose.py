@@ -149,6 +149,48 @@ def test_held_entries_stay_at_their_start_and_the_rest_is_refitted():
     assert out.tolist() == [2.0, 8.0]
 
 
+def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_rises():
+    """``profile_start``: the null first; along the probe's ray (valve null offset 0.02 V per
+    step) the concealed 0.03 V offset makes the first point better than the null and the walk
+    stops once the loss rises (by 0.08 V at the latest, never 0.16 V); a wrong-signed
+    score estimate's ray is worse than the null and stops at its second point (measured:
+    null 2.8e5, probe x 1 1.2e5, x 2 1.2e5 (stop); estimate x 1 3.8e5, x 2 3.0e5 (stop))."""
+    from kneeid import thesis_circuit
+    from kneeid.diagnose import _Fitter, _problem, _theta_at, profile_start
+    from kneeid.fit import _sigmas
+    from kneeid.protocols import orifice_protocols
+    from kneeid.rig import VirtualRig
+
+    protos = [p for p in orifice_protocols() if p.test_id in {"orifice_A_charge_5p4", "orifice_A_discharge_4p6"}]
+    rec = VirtualRig(effects={"valve_null_offset": {"offset_V": 0.03}}, seed=8).record(protos, output_rate_hz=200.0)
+    ids = list(rec.tests)
+    name = "valve_null_offset"
+    # The null is the nominal model fitted (as the diagnosis's control fit is).
+    nom = _problem(thesis_circuit(), [])
+    th_c, st_c, _, _, _ = _Fitter(nom, rec, ids, _sigmas(rec, ids), 1.0).run(_theta_at(nom, {}), {}, (), 10,
+                                                                                lambda s: None)
+    prob = _problem(nom.param.unpack(th_c, nom.base), [name])
+    tr = _Fitter(prob, rec, ids, _sigmas(rec, ids), 1.0)
+    wrong = _theta_at(prob, {name: {"offset_V": -0.01}})[prob.effect_slices[name]]
+    prof = profile_start(tr, prob, name, st_c, wrong, None, 2, log=lambda s: None)
+    labels = [p["start"] for p in prof]
+    assert labels[0] == "null"
+    by = {p["start"]: p for p in prof}
+    probe = [lab for lab in labels if lab.startswith("probe")]
+    assert probe[:2] == ["probe x 1", "probe x 2"] and "probe x 8" not in probe
+    assert by["probe x 1"]["loss"] < 0.5 * by["null"]["loss"]
+    last = by[probe[-1]]
+    assert last["loss"] > min(by[probe[-2]]["loss"], by["null"]["loss"])   # stopped: the loss rose
+    for lab in probe:                                       # magnitudes held at f x probe
+        f = float(lab.split("x ")[1])
+        assert by[lab]["parameters"]["offset_V"] == pytest.approx(0.02 * f, rel=1e-4)  # pin prior 1e12
+    est = [lab for lab in labels if lab.startswith("score estimate")]
+    assert est == ["score estimate x 1", "score estimate x 2"]
+    assert min(by[lab]["loss"] for lab in est) > by["null"]["loss"]
+    best = min(prof, key=lambda p: p["loss"])
+    assert 0.015 <= best["parameters"]["offset_V"] <= 0.045
+
+
 def test_pair_starts_combine_the_members_fits_by_name():
     from types import SimpleNamespace
 

@@ -83,3 +83,28 @@ def test_interp_c1_is_linear_off_nodes_and_c1_at_nodes():
     m_l = (vals[k] - vals[k - 1]) / 0.2
     m_r = (vals[k + 1] - vals[k]) / 0.2
     assert float(interp_c1(5.0, grid, vals)) == pytest.approx(float(vals[k] + (m_r - m_l) * INTERP_CORNER / 4), rel=1e-12)
+
+
+def test_stacked_tables_and_channel_selection_match_the_single_paths():
+    """``interp_c1`` reads stacked tables at one index computation; ``channel_flows`` with a
+    traced channel selects that channel's tables before evaluating two flows. Both must give
+    what reading each table and each path alone gives."""
+    from kneeid.valve import interp_c1
+
+    grid = jnp.linspace(0.0, 10.0, 51)
+    vals = jnp.asarray(np.random.default_rng(1).uniform(0, 1, (3, 51)))
+    u = jnp.asarray([0.0, 0.2 + 1e-3, 4.999, 7.77, 10.0, 11.0])
+    stacked = jax.vmap(lambda uu: interp_c1(uu, grid, vals))(u)
+    single = jnp.stack([jax.vmap(lambda uu, r=r: interp_c1(uu, grid, vals[r]))(u) for r in range(3)], axis=1)
+    np.testing.assert_allclose(stacked, single, rtol=1e-14, atol=0.0)
+
+    v = thesis_valve()
+    p_s, p_c = 7.0e5, 3.2e5
+    for uu in (2.0, 5.0, 6.4, 8.0):
+        for ch, (inl, exh) in enumerate((("A_inlet", "A_exhaust"), ("B_inlet", "B_exhaust"))):
+            want = (float(v.path_flow(inl, uu, p_s, p_c)), float(v.path_flow(exh, uu, p_c, 1.013e5)))
+            for channel in (ch, jnp.asarray(ch)):
+                got = v.channel_flows(channel, uu, p_s, p_c, 1.013e5)
+                assert (float(got[0]), float(got[1])) == pytest.approx(want, rel=1e-14, abs=1e-18)
+    # Nonzero somewhere, so the comparison above is not between zeros.
+    assert abs(float(v.channel_flows(0, 8.0, p_s, p_c)[0])) > 1e-3

@@ -44,8 +44,8 @@ import numpy as np
 from .batch import measured
 from .circuit import Circuit, thesis_circuit
 from .effects import LIBRARY, SensorOffsets, make_effect
-from .fit import (FIT_SETTINGS, Parametrisation, SparseLM, _sigmas, _write_json, chunk_windows, make_windows, metrics,
-                  noise_level, simulate_tests)
+from .fit import (FIT_SETTINGS, Parametrisation, SparseLM, _sigmas, _write_json, chunk_windows,
+                  estimate_initial_states, make_windows, metrics, noise_level, simulate_tests)
 from .recording import Recording
 from .signals import moving_average
 
@@ -575,7 +575,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     # 2. mismatch ---------------------------------------------------------------------
     log("step 2: locating the mismatch")
     ids = [t for t in rec.tests]
-    sims_nom = simulate_tests(nominal, rec, ids)
+    sims_nom = _simulate_whole(nominal, rec, ids, log)
     m_nom = metrics(rec, sims_nom)
     mismatch = locate_mismatch(rec, sims_nom)
     log(f"  {len(mismatch)} windows with structured residuals"
@@ -704,7 +704,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     sims_after = {}
     if final_fit is not None:
         c_after = final_fit["circuit"]
-        sims_after = simulate_tests(c_after, rec, ids)
+        sims_after = _simulate_whole(c_after, rec, ids, log)
     findings = []
     by_effect = {r["effect"]: r for r in ranking}
     for r in ranking:
@@ -718,7 +718,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             entry["parameters"] = {k: v for k, v in eff.values().items()}
             entry["test"] = {"train_lr": f["lr_train"], "heldout_lr": f["lr_held"], "critical": f["critical"],
                              "alpha": alpha, "df": f["k"], "overdispersion_train": phi, "overdispersion_heldout": phi_h}
-            sims_n = sims_after if (n,) == best_key and sims_after else simulate_tests(c_n, rec, ids)
+            sims_n = sims_after if (n,) == best_key and sims_after else _simulate_whole(c_n, rec, ids, log)
             entry["improvement"] = _improvement(rec, m_nom, metrics(rec, sims_n), held)
             entry["uncertainty"] = _effect_stderr(f["fitter"], f["problem"], f, n, phi)
         else:
@@ -754,6 +754,23 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         log(f"wrote {out / 'report.json'} ({time.time() - t_start:.0f} s)")
     log(f"conclusion: {conclusion}")
     return report
+
+
+def _simulate_whole(circuit: Circuit, rec: Recording, ids, log=print) -> dict:
+    """Whole-test simulations with each test's initial state estimated from its first 0.5 s
+    (:func:`kneeid.fit.estimate_initial_states`, as ``kneeid fit`` reports its metrics): from
+    the first recorded sample, its noise stays in a free rod's position for the whole test and
+    a test that starts in motion starts with a velocity error (measured on a friction test
+    starting 1 mm from the stroke end at 0.23 m/s: 0.3-1.6 mm off over its first ten samples,
+    the located mismatch of largest score, 116x the noise), which no candidate effect models.
+    Falls back to the recorded first sample (with a line in the log) if the estimate fails."""
+    ids_state = [t for t in ids if rec.tests[t].configuration != "cylinder_driven"]
+    try:
+        init = estimate_initial_states(circuit, rec, ids_state)
+    except Exception as e:  # noqa: BLE001 - the recorded first sample is still a valid start
+        log(f"  initial-state estimate failed ({type(e).__name__}: {e}); simulating from the first recorded samples")
+        init = None
+    return simulate_tests(circuit, rec, ids, initial_states=init)
 
 
 def _release_compiled():

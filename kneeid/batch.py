@@ -149,7 +149,7 @@ def use_cpu_cores(n: int | None = None) -> None:
         pass
 
 
-def over_devices(fn, in_axes):
+def over_devices(fn, in_axes, split: bool = True):
     """Wrap a ``vmap``ped function so that its batch is split across devices, each device
     running its share as its own ``vmap`` (:func:`jax.shard_map` over a one-axis mesh).
 
@@ -162,14 +162,16 @@ def over_devices(fn, in_axes):
     step, each device here solves its own members until they are done: on two host-CPU
     devices of this 2-core machine the Jacobian of the bundled data's 112 free-rod windows
     took 3.1 s, 6.3 s on one device and 8.5 s as a sharded ``jit``. On CPU, ask for one
-    device per core with :func:`use_cpu_cores` before JAX starts (the CLI does this)."""
+    device per core with :func:`use_cpu_cores` before JAX starts (the CLI does this).
+    ``split=False``: the same call signature, always on one device (for what shard_map does
+    not trace)."""
     from jax.sharding import Mesh, PartitionSpec
 
     compiled = {}
 
     def call(*args, devices=None):
         devices = tuple(jax.local_devices() if devices is None else devices)
-        if len(devices) == 1:
+        if len(devices) == 1 or not split:
             return fn(*args)
         n_dev = len(devices)
         n = next(int(jax.tree_util.tree_leaves(a)[0].shape[0]) for a, ax in zip(args, in_axes) if ax == 0)

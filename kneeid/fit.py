@@ -916,8 +916,13 @@ def _window_functions(param, conf, settings, names, P):
         return res, J, sim.result
 
     axes = (None, None, None, 0, 0, 0, 0, 0)
-    fns = (over_devices(jax.jit(jax.vmap(block, in_axes=axes)), axes),
-           over_devices(jax.jit(jax.vmap(r, in_axes=axes[:-1])), axes[:-1]))
+    # A driven rod's Jacobian (jacfwd through its implicit one-step-per-sample solve) is not
+    # split across devices: under shard_map the Newton step's linear solve fails to trace
+    # (lineax: "pytree does not match out_structure", measured on the Zillen recordings with
+    # a frictional-lag or presliding state); its solve is cheap.
+    split = conf != "cylinder_driven"
+    fns = (over_devices(jax.jit(jax.vmap(block, in_axes=axes)), axes, split=split),
+           over_devices(jax.jit(jax.vmap(r, in_axes=axes[:-1])), axes[:-1], split=split))
     _WINDOW_FNS[key] = fns
     return fns
 

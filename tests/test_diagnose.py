@@ -228,3 +228,25 @@ def test_force_offset_is_held_where_no_test_separates_it_from_the_friction_level
     assert fitter.lm(()).Q[i, i] >= 1e12
     rec.tests["c"] = Test("c", {"kind": "fixed_rod", "configuration": "cylinder_fixed"}, {})
     assert len(_Fitter(prob, rec, ["a"], {"F": 0.1}, 1.0).held) == 0
+
+
+def test_driven_rod_jacobian_with_an_effect_state_on_several_devices():
+    """The window Jacobians of a driven rod whose candidate carries a state (frictional lag:
+    the driven solve's implicit steps) run with the suite's two CPU devices (before the fix,
+    shard_map failed to trace the Newton step's linear solve on the Zillen recordings)."""
+    import jax
+
+    from kneeid import thesis_circuit
+    from kneeid.diagnose import _Fitter, _problem, _theta_at
+
+    assert len(jax.local_devices()) >= 2
+    rec = Recording(tests={"a": _driven_test("a"), "b": _driven_test("b")})
+    name = "frictional_lag"
+    prob = _problem(thesis_circuit(), [name])
+    fitter = _Fitter(prob, rec, ["a", "b"], {"F": 0.1}, 1.0)
+    lm = fitter.lm((name,))
+    f, A, g = lm.normal_equations(fitter.full(_theta_at(prob, {name: {"tau_s": 0.01}}), {}, (name,)))
+    i = int(prob.effect_slices[name][0])
+    assert np.isfinite(f) and np.all(np.isfinite(A)) and np.all(np.isfinite(g))
+    assert A[i, i] > 0.0                                   # the lag moves the force
+    assert not lm.failures

@@ -492,8 +492,10 @@ def _batched_simulator(conf: str, settings: SolverSettings):
     key = (conf, settings.solver, settings.rtol, settings.atol, settings.dt0, settings.max_steps, settings.adjoint,
            settings.checkpoints)
     if key not in _SIMULATORS:
+        # (a driven rod with an effect state is not split: see _window_functions)
         _SIMULATORS[key] = over_devices(jax.jit(jax.vmap(lambda c, i: c.simulate(conf, i, settings),
-                                                         in_axes=(None, 0))), (None, 0))
+                                                         in_axes=(None, 0))), (None, 0),
+                                        split=conf != "cylinder_driven")
     return _SIMULATORS[key]
 
 
@@ -916,7 +918,7 @@ def _window_functions(param, conf, settings, names, P):
         return res, J, sim.result
 
     axes = (None, None, None, 0, 0, 0, 0, 0)
-    # A driven rod's Jacobian (jacfwd through its implicit one-step-per-sample solve) is not
+    # A driven rod (its implicit one-step-per-sample solve, and the jacfwd through it) is not
     # split across devices: under shard_map the Newton step's linear solve fails to trace
     # (lineax: "pytree does not match out_structure", measured on the Zillen recordings with
     # a frictional-lag or presliding state); its solve is cheap.

@@ -250,3 +250,9 @@ def test_driven_rod_jacobian_with_an_effect_state_on_several_devices():
     assert np.isfinite(f) and np.all(np.isfinite(A)) and np.all(np.isfinite(g))
     assert A[i, i] > 0.0                                   # the lag moves the force
     assert not lm.failures
+    # Whole-test simulation of the same circuit (diagnosis step 5) on the same devices.
+    from kneeid.fit import simulate_tests
+
+    c = prob.param.unpack(_theta_at(prob, {name: {"tau_s": 0.01}}), prob.base)
+    sims = simulate_tests(c, rec, ["a", "b"])
+    assert all(np.all(np.isfinite(s["F"])) for s in sims.values())

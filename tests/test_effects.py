@@ -140,6 +140,27 @@ def test_pressure_dependence_scales_the_dry_friction_per_direction(circuit):
         float(fr.force(0.3, None, 0.0, P_ATM, P_ATM)), rel=1e-12)
 
 
+def test_pressure_dependence_scales_the_friction_per_direction(circuit):
+    """pressure_dependent_friction: F_f (1 + kappa(v) p_g / 5 bar), kappa_+ above v = 0,
+    kappa_- below; the nominal force at the null and at atmospheric chambers. (Scaling only
+    the dry part, F_f less C_v v, was tried: on the dev scenario it predicted the held-out
+    tests worse, held-out LR 56.9 against 177.8.)"""
+    from kneeid.gas import P_ATM
+
+    fr = circuit.friction
+    p_a = p_b = P_ATM + 5e5                                  # p_g = 5 bar
+    c = _with(circuit, make_effect("pressure_dependent_friction", {"kappa": [0.2, -0.1]}))
+    for v, kappa in ((0.3, 0.2), (-0.3, -0.1)):
+        f0 = float(fr.force(v, None, 0.0, p_a, p_b))
+        got = float(c.friction_force(v, jnp.zeros(0), 0.0, p_a, p_b, [jnp.zeros(0)]))
+        assert got == pytest.approx(f0 * (1.0 + kappa), rel=1e-12)
+    null = _with(circuit, make_effect("pressure_dependent_friction"))
+    assert float(null.friction_force(0.3, jnp.zeros(0), 0.0, p_a, p_b, [jnp.zeros(0)])) == pytest.approx(
+        float(fr.force(0.3, None, 0.0, p_a, p_b)), rel=1e-14)
+    assert float(c.friction_force(0.3, jnp.zeros(0), 0.0, P_ATM, P_ATM, [jnp.zeros(0)])) == pytest.approx(
+        float(fr.force(0.3, None, 0.0, P_ATM, P_ATM)), rel=1e-12)
+
+
 def test_effect_parameters_are_trainable_leaves(circuit):
     c = _with(circuit, SensorOffsets(), make_effect("pressure_dependent_friction", {"kappa": [0.2, 0.1]}),
               make_effect("sensor_delay", {"delay_s": [0.0, 0.004, 0.0, 0.0, 0.0]}))

@@ -226,16 +226,12 @@ class Presliding(AbstractEffect):
 
 
 class PressureDependentFriction(AbstractEffect):
-    """Seal friction growing with chamber pressure: the dry part of the friction force (F_f
-    less its viscous term C_v v, i.e. the static and Coulomb levels of Eq 4.7) scaled by
-    (1 + kappa(v) p_g / 5 bar), p_g the mean gauge pressure of the chambers, kappa =
-    (kappa_+, kappa_-) per direction of motion (dimensionless, signed), blended across v = 0
-    as the Stribeck branches are. A lip seal is pressed against its counterface by the
-    pressure behind it, which raises its contact (normal) force and with it the dry friction;
-    the viscous term, the shear of the lubricant film, is left as it is (with a friction
-    model other than Stribeck's, the whole force is scaled). Measured on the Zillen seal
-    recordings: 1 to 7 bar raised the fitted Coulomb level from 5.0 to 12.2 N in one direction
-    and left the other at 2.9-3.1 N, so the two directions need not grow alike."""
+    """Seal friction growing with chamber pressure: F_f x (1 + kappa(v) p_g / 5 bar), p_g the
+    mean gauge pressure of the chambers, kappa = (kappa_+, kappa_-) per direction of motion
+    (dimensionless, signed), blended across v = 0 as the Stribeck branches are. A lip seal is
+    pressed against its counterface by the pressure behind it, so the two directions need not
+    grow alike (measured on the Zillen seal recordings: 1 to 7 bar raised the fitted Coulomb
+    level from 5.0 to 12.2 N in one direction and left the other at 2.9-3.1 N)."""
 
     kappa: Array = eqx.field(converter=jnp.asarray, default_factory=lambda: jnp.zeros(2))
     name: ClassVar[str] = "pressure_dependent_friction"
@@ -250,19 +246,10 @@ class PressureDependentFriction(AbstractEffect):
             raise ValueError(f"pressure_dependent_friction: kappa must be (kappa_+, kappa_-), got shape "
                              f"{jnp.shape(self.kappa)}")
 
-    def friction(self, f, z, ctx):
+    def friction_scale(self, ctx):
         p_g = 0.5 * (ctx["p_A"] + ctx["p_B"]) - P_ATM
         lam = _direction_weight(ctx)
-        gain = (lam * self.kappa[0] + (1.0 - lam) * self.kappa[1]) * p_g / 5e5
-        fr = ctx["friction_model"]
-        if isinstance(fr, StribeckFriction):
-            p, sat = _branch_params(fr, ctx["v"])
-            # Eq 4.7-4.8's viscous term as StribeckFriction.force has it, with the other
-            # effects' scaling of the force.
-            viscous = ctx["friction_scale"] * sat * p["C_vf"] * _speed(ctx["v"])
-        else:
-            viscous = 0.0
-        return f + gain * (f - viscous)
+        return 1.0 + (lam * self.kappa[0] + (1.0 - lam) * self.kappa[1]) * p_g / 5e5
 
 
 class PositionDependentFriction(AbstractEffect):

@@ -118,28 +118,6 @@ def test_supply_offset_moves_a_charged_vessel_not_a_discharged_one(circuit):
     assert abs(shift[-1]) < 0.3 * abs(shift[99])               # discharging towards P_ATM
 
 
-def test_pressure_dependence_scales_the_dry_friction_per_direction(circuit):
-    """pressure_dependent_friction: F_f + kappa(v) p_g / 5 bar (F_f - C_v v), the viscous term
-    left alone; kappa_+ above v = 0, kappa_- below; the nominal force at the null."""
-    from kneeid.gas import P_ATM
-
-    fr = circuit.friction
-    p_a = p_b = P_ATM + 5e5                                  # p_g = 5 bar
-    c = _with(circuit, make_effect("pressure_dependent_friction", {"kappa": [0.2, -0.1]}))
-    for v, kappa, br in ((0.3, 0.2, fr.positive), (-0.3, -0.1, fr.negative)):
-        f0 = float(fr.force(v, None, 0.0, p_a, p_b))
-        viscous = br.C_vf * v                                # |v| > epsilon: saturated
-        got = float(c.friction_force(v, jnp.zeros(0), 0.0, p_a, p_b, [jnp.zeros(0)]))
-        assert got == pytest.approx(f0 + kappa * (f0 - float(viscous)), rel=1e-9)
-        assert abs(f0 - float(viscous)) > 10.0               # a dry part to scale
-    null = _with(circuit, make_effect("pressure_dependent_friction"))
-    assert float(null.friction_force(0.3, jnp.zeros(0), 0.0, p_a, p_b, [jnp.zeros(0)])) == pytest.approx(
-        float(fr.force(0.3, None, 0.0, p_a, p_b)), rel=1e-14)
-    # At atmospheric chambers nothing changes.
-    assert float(c.friction_force(0.3, jnp.zeros(0), 0.0, P_ATM, P_ATM, [jnp.zeros(0)])) == pytest.approx(
-        float(fr.force(0.3, None, 0.0, P_ATM, P_ATM)), rel=1e-12)
-
-
 def test_pressure_dependence_scales_the_friction_per_direction(circuit):
     """pressure_dependent_friction: F_f (1 + kappa(v) p_g / 5 bar), kappa_+ above v = 0,
     kappa_- below; the nominal force at the null and at atmospheric chambers. (Scaling only

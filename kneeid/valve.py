@@ -13,7 +13,6 @@ import csv
 from pathlib import Path
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike
@@ -111,21 +110,28 @@ class Valve(eqx.Module):
         return self._flow(getattr(self, path), u, p_up, p_down)
 
     def _flow(self, table: OrificeTable, u, p_up, p_down) -> Array:
-        area, b, a, beta = table.at(u - (self.u_neutral - self.u_nominal), self.u_grid)
+        return self._orifice(table.at(u - (self.u_neutral - self.u_nominal), self.u_grid), p_up, p_down)
+
+    def _orifice(self, params, p_up, p_down) -> Array:
+        area, b, a, beta = params
         return orifice_mass_flow(self.flow, self.cd, area, p_up, p_down, b, a, beta)
 
     def channel_flows(self, channel: ArrayLike, u: ArrayLike, p_supply: ArrayLike,
                       p_chamber: ArrayLike, p_atm: ArrayLike = P_ATM) -> tuple[Array, Array]:
         """(inlet flow supply -> chamber, exhaust flow chamber -> atmosphere), kg/s, signed, for
         channel 0 (A) or 1 (B). ``channel`` may be traced, so A and B tests batch together:
-        the channel's tables are then selected before the two flows are evaluated."""
+        then the four paths' tables are read at once and the channel's values selected before
+        the two flows are evaluated (the tables themselves stay unbatched under ``vmap``)."""
         if isinstance(channel, (int, np.integer)):
             inlet, exhaust = (self.A_inlet, self.A_exhaust) if channel == 0 else (self.B_inlet, self.B_exhaust)
-        else:
-            is_a = jnp.asarray(channel) == 0
-            pick = lambda ta, tb: jax.tree_util.tree_map(lambda x, y: jnp.where(is_a, x, y), ta, tb)
-            inlet, exhaust = pick(self.A_inlet, self.B_inlet), pick(self.A_exhaust, self.B_exhaust)
-        return self._flow(inlet, u, p_supply, p_chamber), self._flow(exhaust, u, p_chamber, p_atm)
+            return self._flow(inlet, u, p_supply, p_chamber), self._flow(exhaust, u, p_chamber, p_atm)
+        tabs = jnp.stack([jnp.stack([t.A_eff, t.b, t.a, t.beta]) for t in
+                          (self.A_inlet, self.A_exhaust, self.B_inlet, self.B_exhaust)])
+        vals = interp_c1(u - (self.u_neutral - self.u_nominal), self.u_grid, tabs)  # (path, column)
+        is_a = jnp.asarray(channel) == 0
+        inlet = jnp.where(is_a, vals[0], vals[2])
+        exhaust = jnp.where(is_a, vals[1], vals[3])
+        return self._orifice(inlet, p_supply, p_chamber), self._orifice(exhaust, p_chamber, p_atm)
 
 
 def _read_table_csv(path: Path) -> dict[str, dict[str, np.ndarray]]:

@@ -109,8 +109,12 @@ class Valve(eqx.Module):
         """Signed mass flow (kg/s) from ``p_up``'s node to ``p_down``'s through one path."""
         return self._flow(getattr(self, path), u, p_up, p_down)
 
+    def _table_command(self, u):
+        """The command the tables are read at: u shifted by the neutral's offset (V)."""
+        return u - (self.u_neutral - self.u_nominal)
+
     def _flow(self, table: OrificeTable, u, p_up, p_down) -> Array:
-        return self._orifice(table.at(u - (self.u_neutral - self.u_nominal), self.u_grid), p_up, p_down)
+        return self._orifice(table.at(self._table_command(u), self.u_grid), p_up, p_down)
 
     def _orifice(self, params, p_up, p_down) -> Array:
         area, b, a, beta = params
@@ -127,7 +131,7 @@ class Valve(eqx.Module):
             return self._flow(inlet, u, p_supply, p_chamber), self._flow(exhaust, u, p_chamber, p_atm)
         tabs = jnp.stack([jnp.stack([t.A_eff, t.b, t.a, t.beta]) for t in
                           (self.A_inlet, self.A_exhaust, self.B_inlet, self.B_exhaust)])
-        vals = interp_c1(u - (self.u_neutral - self.u_nominal), self.u_grid, tabs)  # (path, column)
+        vals = interp_c1(self._table_command(u), self.u_grid, tabs)  # (path, column)
         is_a = jnp.asarray(channel) == 0
         inlet = jnp.where(is_a, vals[0], vals[2])
         exhaust = jnp.where(is_a, vals[1], vals[3])

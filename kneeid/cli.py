@@ -207,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--profile-steps", type=int, default=8,
                    help="most LM iterations re-fitting the nominal parameters at each magnitude of a candidate's "
                         "start profile, warm-started along the profile's ray (0: no re-fit)")
+    d.add_argument("--drop-steps", type=int, default=8,
+                   help="LM iterations re-fitting the nominal model from each candidate's fit with the candidate "
+                        "removed (the null of its likelihood-ratio test)")
     d.add_argument("--no-plots", action="store_true")
     d.add_argument("--force", action="store_true", help="replace an existing report")
     d.set_defaults(func=cmd_diagnose)

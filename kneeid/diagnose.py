@@ -24,9 +24,13 @@ Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
    windows and on the held-out tests' windows (every parameter fixed, only the windows'
    initial states re-estimated): 2 (L_nominal - L_candidate) / phi >= chi2_k(1 - alpha), with the
    over-dispersion phi the nominal loss per residual (McCullagh and Nelder 1989, sec 9.2).
-   L_nominal is the better of the control fit and the candidate's fit with the candidate set
-   back to its null (states re-estimated): the nominal model's best known point, so a gain
-   carried by the re-estimated nuisance parameters is not credited to the effect.
+   L_nominal is the better of the control fit and the nominal model re-fitted from the
+   candidate's fit (the candidate at its null, its Gauss-Newton projection onto the nuisance
+   parameters handed to them, :func:`null_refit`): the nominal model's best known point, so a
+   gain carried by the re-estimated nuisance parameters (or by the candidate's extra
+   iterations) is not credited to the effect. Residuals within a window are autocorrelated
+   (a misfit is a smooth curve), so each LR is divided by the long-run variance factor of the
+   comparison (:func:`correlation_factor`, at least 1).
    Both must pass, and the fitted magnitude must be one the data resolve. When nothing passes the conclusion is ``none``.
 
 The report follows ``docs/spec/diagnosis-report.md`` (``report.json``), with ``report.md``
@@ -44,7 +48,7 @@ import numpy as np
 from .batch import measured
 from .circuit import Circuit, thesis_circuit
 from .effects import LIBRARY, SensorOffsets, make_effect
-from .fit import (FIT_SETTINGS, Parametrisation, SparseLM, _sigmas, _write_json, chunk_windows,
+from .fit import (FIT_SETTINGS, HUBER, Parametrisation, SparseLM, _sigmas, _write_json, chunk_windows,
                   estimate_initial_states, make_windows, metrics, noise_level, simulate_tests)
 from .recording import Recording
 from .signals import moving_average
@@ -272,8 +276,31 @@ class _Fitter:
         only the window initial states re-estimated (a few LM iterations from the measured
         states, or from ``states``): prediction of tests the parameters never saw, judged like
         the fitted ones. (Globals are held only by a fitter made with ``pin_globals``.)"""
+        return self.heldout_fit(theta, free, steps, states, over)[0]
+
+    def heldout_fit(self, theta, free=(), steps: int = 4, states=None, over=None) -> tuple:
+        """(:meth:`heldout_loss`, the re-estimated window states)."""
         th, st, _, _, _ = self.run(theta, states or {}, free, steps, lambda s: None)
-        return self.loss(theta, st, free, over)
+        return self.loss(theta, st, free, over), st
+
+    def residual_blocks(self, theta, states, free=(), over=None) -> list:
+        """Normalised residuals at ``theta`` of the windows ``over`` (default: those in this
+        model's fit), per batch: (key, r) with r of shape (windows, signals, samples), zero
+        where a window has no sample; key (configuration, signals, samples) groups batches
+        whose residuals share a correlation structure."""
+        lm = self.lm(free)
+        over = self.windows(free) if over is None else over
+        te = jnp.concatenate([self.full(theta, states, free), jnp.zeros(1)])
+        out = []
+        for k, ((_, res, tg, mask, _, local), b) in enumerate(zip(lm.fns, self.batches)):
+            act = np.asarray(over[k], bool)
+            if not act.any():
+                continue
+            r, _ = res(te, lm.base, lm.sig, b.inputs, tg, mask, local)
+            names = sorted(b.targets)
+            T = np.asarray(b.mask).shape[1]
+            out.append(((b.configuration, tuple(names), T), np.asarray(r)[act].reshape(-1, len(names), T)))
+        return out
 
     def run(self, theta, states, free, max_steps, log, hold=None):
         """``max_steps`` LM iterations from ``theta`` and window ``states`` with the candidates
@@ -303,6 +330,94 @@ def _transfer(theta_src, names_src, names_dst, theta_dst) -> np.ndarray:
         if n in pos:
             out[j] = float(theta_src[pos[n]])
     return out
+
+
+def correlation_factor(r_alt: list, r_null: list, huber: float | None = HUBER) -> float:
+    """Long-run variance factor tau of a likelihood-ratio comparison whose residuals are
+    autocorrelated: the quasi-LR 2 (L_0 - L_1) / phi counts every residual as independent, but
+    a misfit left in a window is a smooth curve, not white noise, and the residuals of
+    neighbouring samples (and of the signals of one window) move together. For a linear model
+    the LR along the fitted change d = r_0 - r_1 of the residuals has the null variance
+    d^T Omega d / d^T d instead of phi (the Wald statistic with a heteroskedasticity and
+    autocorrelation consistent covariance, Newey and West 1987); Omega is estimated by the
+    pooled (biased, hence positive semi-definite) auto- and cross-covariances of the
+    alternative's residuals ``r_alt`` within windows, all lags of a window, per group of
+    batches with one configuration, signal set and window length; the residuals are
+    Huber-clipped as in the loss. Windows are taken as independent of each other.
+    ``r_alt``, ``r_null``: :meth:`_Fitter.residual_blocks` of the two models over the same
+    windows. Returns tau = d^T Omega d / (phi d^T d), phi the pooled variance (1: white
+    residuals; the LR to test is LR / max(tau, 1))."""
+    groups = {}
+    for (key, r1), (key0, r0) in zip(r_alt, r_null):
+        if key != key0 or r1.shape != r0.shape:
+            raise ValueError("correlation_factor: the two models' residuals are not over the same windows")
+        groups.setdefault(key, []).append((r1, r0))
+    num = den = ss = n = 0.0
+    for key, pairs in groups.items():
+        R = np.concatenate([p[0] for p in pairs])
+        D = np.concatenate([p[1] - p[0] for p in pairs])
+        if huber is not None:
+            R = np.clip(R, -huber, huber)
+        n_obs = max(float(np.count_nonzero(R)) / R.shape[1], 1.0)  # samples per signal
+        T = R.shape[2]
+        for lag in range(T):
+            g = np.einsum("wst,wut->su", R[:, :, :T - lag], R[:, :, lag:]) / n_obs
+            c = np.einsum("wst,wut->su", D[:, :, :T - lag], D[:, :, lag:])
+            num += (1.0 if lag == 0 else 2.0) * float(np.sum(g * c))
+        den += float(np.sum(D**2))
+        ss += float(np.sum(R**2))
+        n += float(np.count_nonzero(R))
+    if den <= 0.0 or n == 0.0:
+        return 1.0
+    phi = ss / n
+    return float(num / (phi * den)) if phi > 0 else 1.0
+
+
+def null_refit(tr: _Fitter, cp: _Problem, combo, theta, states, steps: int, log=print) -> tuple:
+    """The nominal model's best point near a candidate's fit: (theta, states) with the
+    candidates ``combo`` at their null and the nuisance parameters (and window states) first
+    moved by the Gauss-Newton projection of the effect onto them -- d_n = -A_nn^-1 A_ne d_e at
+    the fit's last linearisation, what of the effect the nominal model can express (a uniform
+    friction scale by the Stribeck levels, say) -- then re-fitted for ``steps`` LM iterations.
+    Setting the effect to its null with the nuisance where the candidate's fit left them
+    credits the effect with whatever the nuisance moved to compensate for it; measured on
+    the bundled (null) recording, a 7-node position table fitted a uniform 0.5 % friction
+    scale and its removal raised the loss from 18 846 to 20 607."""
+    lm = tr.lm(tuple(combo))
+    P = len(cp.names)
+    th = np.asarray(theta, float).copy()
+    full = np.array(tr.full(th, states, tuple(combo)))
+    eff = np.concatenate([cp.effect_slices[n] for n in combo])
+    null = _theta_at(cp, {n: LIBRARY[n].null for n in combo})
+    d_e = null[eff] - th[eff]
+    if lm.last_data is not None and len(lm.last_data[2]) == len(full):
+        A = lm.last_data[2].copy()
+        A[P:, P:] += np.diag(lm.prior_w)
+        held = np.zeros(len(full), bool)
+        held[:P] = np.diag(lm.Q) >= 1e10
+        held[eff] = True
+        nuis = np.flatnonzero(~held)
+        Ann = A[np.ix_(nuis, nuis)]
+        dg = np.diag(Ann).copy()
+        ok = dg > 1e-12 * max(dg.max(initial=0.0), 1e-300)
+        d_n = np.zeros(len(nuis))
+        if ok.any():
+            sub = nuis[ok]
+            # Damped as a Levenberg-Marquardt step (lambda 1e-3): the nuisance block is
+            # ill-conditioned (window states, sparsely visited table entries), and the
+            # undamped projection moves them far beyond where the linearisation holds
+            # (measured on two free-rod tests: loss 3 973 undamped, 571 damped, 409 the fit).
+            Ass = A[np.ix_(sub, sub)] + np.diag(1e-9 * dg[ok].max() + 1e-3 * dg[ok])
+            d_n[ok] = -np.linalg.solve(Ass, A[np.ix_(sub, eff)] @ d_e)
+        full[nuis] += d_n
+    full[eff] = null[eff]
+    lo, hi = cp.param.bounds()
+    full[:P] = np.clip(full[:P], lo, hi)
+    th0 = full[:P]
+    st0 = dict(zip(lm.local_names, full[P:].tolist()))
+    if steps > 0:
+        th0, st0, _, _, _ = tr.run(th0, st0, (), steps, log)
+    return th0, st0
 
 
 def _pair_starts(combo, fits: dict, cp: _Problem, theta_null: np.ndarray) -> list:
@@ -515,7 +630,8 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
 
 
 def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: int = 3, alpha: float = 1e-3,
-             max_steps: int = 20, candidate_steps: int = 8, profile_steps: int = 8, window: float = 1.0, log=print,
+             max_steps: int = 20, candidate_steps: int = 8, profile_steps: int = 8, drop_steps: int = 8,
+             window: float = 1.0, log=print,
              plots: bool = True, start: Circuit | None = None) -> dict:
     """Run the whole diagnosis on a recording; returns the report (and writes it, with
     figures and ``report.md``, to ``out`` when given). ``candidates``: effect names to
@@ -599,7 +715,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     phi_h = max(2.0 * L_held_nom / max(n_held, 1), 1e-12) if n_held else 1.0
     log("  nominal control fit (no candidate) for the same iterations")
     th_c, st_c, _, _, _ = nom_train.run(th_n, states, (), candidate_steps, lambda s: log("    " + s))
-    L_held_ctrl = nom_held.heldout_loss(th_c) if nom_held else 0.0
+    L_held_ctrl, sh_ctrl = nom_held.heldout_fit(th_c) if nom_held else (0.0, {})
     # Every model's loss is taken over the windows the control fit kept.
     ref = nom_train.windows()
     ref_h = nom_held.windows() if nom_held else None
@@ -633,22 +749,35 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         th, st, hist_c, it_c, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: log("    " + s))
         L = tr.loss(th, st, tuple(combo), over=ref)
         held_fitter = _Fitter(cp, rec, held, sigmas, window, pin_globals=True) if held else None
-        Lh = held_fitter.heldout_loss(th, tuple(combo), over=ref_h) if held else L_held_ctrl
+        Lh, sh = held_fitter.heldout_fit(th, tuple(combo), over=ref_h) if held else (L_held_ctrl, {})
         # The null model's loss is the best of two nominal-model fits: the control fit, and the
-        # candidate's own fit with the candidate set back to its null (window states
-        # re-estimated). A candidate fit also moves the nuisance parameters; if the loss it
-        # gains stays when the effect itself is removed, the effect did not earn it.
-        th_null = np.asarray(th).copy()
-        null_theta = _theta_at(cp, {n: LIBRARY[n].null for n in combo})
-        for n in combo:
-            th_null[cp.effect_slices[n]] = null_theta[cp.effect_slices[n]]
-        L_drop = _Fitter(cp, rec, train, sigmas, window, pin_globals=True).heldout_loss(th_null, tuple(combo), states=st,
-                                                                                         over=ref)
-        Lh_drop = held_fitter.heldout_loss(th_null, tuple(combo), over=ref_h) if held else L_held_ctrl
-        L0, Lh0 = min(L_ctrl, L_drop), min(L_held_ctrl, Lh_drop)
+        # nominal model re-fitted from the candidate's fit, the effect set back to its null and
+        # its projection onto the nuisance parameters taken over by them (:func:`null_refit`).
+        # A candidate fit also moves the nuisance parameters (and runs more iterations than the
+        # control fit); a gain that stays when the effect itself is removed is not the effect's.
+        th_null, st_null = null_refit(tr, cp, combo, th, st, drop_steps, lambda s: log("    drop: " + s))
+        L_drop = tr.loss(th_null, st_null, (), over=ref)
+        Lh_drop, sh_drop = (held_fitter.heldout_fit(th_null, (), over=ref_h) if held else (L_held_ctrl, {}))
+        # Residuals of the better null model, for the correlation of the comparison.
+        if L_drop < L_ctrl:
+            L0, r0 = L_drop, tr.residual_blocks(th_null, st_null, (), over=ref)
+        else:
+            L0, r0 = L_ctrl, nom_train.residual_blocks(th_c, st_c, (), over=ref)
+        if not held:
+            Lh0, rh0 = Lh_drop, None
+        elif Lh_drop < L_held_ctrl:
+            Lh0, rh0 = Lh_drop, held_fitter.residual_blocks(th_null, sh_drop, (), over=ref_h)
+        else:
+            Lh0, rh0 = L_held_ctrl, nom_held.residual_blocks(th_c, sh_ctrl, (), over=ref_h)
         k = int(sum(len(cp.effect_slices[n]) for n in combo))
-        lr = 2.0 * (L0 - L) / phi
-        lr_h = 2.0 * (Lh0 - Lh) / phi_h
+        finite = np.isfinite(L) and np.isfinite(Lh)
+        tau = correlation_factor(tr.residual_blocks(th, st, tuple(combo), over=ref), r0) if finite else 1.0
+        tau_h = (correlation_factor(held_fitter.residual_blocks(th, sh, tuple(combo), over=ref_h), rh0)
+                 if held and finite else 1.0)
+        lr_iid = 2.0 * (L0 - L) / phi
+        lr_h_iid = 2.0 * (Lh0 - Lh) / phi_h
+        lr = lr_iid / max(tau, 1.0)
+        lr_h = lr_h_iid / max(tau_h, 1.0)
         crit = _chi2_quantile(1.0 - alpha, k)
         c_fit = cp.param.unpack(jnp.asarray(th), cp.base)
         # A magnitude below what the data resolve (e.g. a delay of a hundredth of a sample) is
@@ -661,19 +790,24 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 + "); rejected")
         res = {"failures": failures, "combo": list(combo), "theta": th, "states": st, "loss": L, "loss_held": Lh, "k": k,
                "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
-               "lr_train": lr, "lr_held": lr_h, "critical": crit, "problem": cp, "fitter": tr,
+               "lr_train": lr, "lr_held": lr_h, "lr_train_independent": lr_iid, "lr_held_independent": lr_h_iid,
+               "correlation_train": tau, "correlation_heldout": tau_h, "theta_null": th_null, "states_null": st_null,
+               "critical": crit, "problem": cp, "fitter": tr, "held_fitter": held_fitter, "states_held": sh,
                "circuit": c_fit, "resolved": resolved,
                "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile],
                "accepted": bool(lr >= crit and (lr_h >= crit if held else True) and resolved)}
         log(f"  {'+'.join(combo):40s} loss {L:.1f} (control {L_ctrl:.1f}, effect removed {L_drop:.1f}); "
             f"held out {Lh:.1f} ({L_held_ctrl:.1f}, {Lh_drop:.1f})")
+        log(f"  {'':40s} correlation factor tau {tau:.2f} (fitted), {tau_h:.2f} (held out); "
+            f"LR as if independent {lr_iid:.1f}, {lr_h_iid:.1f}")
         log(f"  {'':40s} train LR {lr:10.1f}  held-out LR {lr_h:10.1f}  (chi2 crit {crit:.1f}, "
             f"k {k}){'' if resolved else ', magnitude below resolution'} -> "
             f"{'accepted' if res['accepted'] else 'rejected'}")
         _release_compiled()
         if out is not None:  # partial results of a long run are kept
             done.append({k: res[k] for k in ("combo", "loss", "loss_held", "loss_effect_removed",
-                                              "loss_held_effect_removed", "k", "lr_train", "lr_held", "critical",
+                                              "loss_held_effect_removed", "k", "lr_train", "lr_held", "lr_train_independent",
+                                              "lr_held_independent", "correlation_train", "correlation_heldout", "critical",
                                               "resolved", "accepted", "profile", "failures")} | {"parameters": {
                 e.name: e.values() for e in res["circuit"].effects if e.name in combo}})
             _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,
@@ -691,8 +825,20 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         single = fits[(acc[0],)]
         k2 = fits[pair]["k"] - single["k"]
         crit2 = _chi2_quantile(1.0 - alpha, k2)
-        lr2 = 2.0 * (single["loss"] - fits[pair]["loss"]) / phi
-        lr2_h = 2.0 * (single["loss_held"] - fits[pair]["loss_held"]) / phi_h
+        fp = fits[pair]
+        tau2 = tau2_h = 1.0
+        if np.isfinite(fp["loss"]) and np.isfinite(fp["loss_held"]):
+            tau2 = correlation_factor(fp["fitter"].residual_blocks(fp["theta"], fp["states"], pair, over=ref),
+                                      single["fitter"].residual_blocks(single["theta"], single["states"],
+                                                                       (acc[0],), over=ref))
+            if held:
+                tau2_h = correlation_factor(
+                    fp["held_fitter"].residual_blocks(fp["theta"], fp["states_held"], pair, over=ref_h),
+                    single["held_fitter"].residual_blocks(single["theta"], single["states_held"], (acc[0],),
+                                                          over=ref_h))
+        lr2 = 2.0 * (single["loss"] - fp["loss"]) / phi / max(tau2, 1.0)
+        lr2_h = 2.0 * (single["loss_held"] - fp["loss_held"]) / phi_h / max(tau2_h, 1.0)
+        log(f"  second effect given the first: correlation factor tau {tau2:.2f} (fitted), {tau2_h:.2f} (held out)")
         log(f"  second effect given the first: train LR {lr2:.1f}, held-out LR {lr2_h:.1f} (crit {crit2:.1f})")
         if lr2 >= crit2 and (lr2_h >= crit2 or not held) and fits[pair]["resolved"]:
             conclusion_effects = list(pair)
@@ -717,10 +863,14 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             eff = next(e for e in c_n.effects if e.name == n)
             entry["parameters"] = {k: v for k, v in eff.values().items()}
             entry["test"] = {"train_lr": f["lr_train"], "heldout_lr": f["lr_held"], "critical": f["critical"],
-                             "alpha": alpha, "df": f["k"], "overdispersion_train": phi, "overdispersion_heldout": phi_h}
+                             "alpha": alpha, "df": f["k"], "overdispersion_train": phi, "overdispersion_heldout": phi_h,
+                             "correlation_train": f["correlation_train"], "correlation_heldout": f["correlation_heldout"],
+                             "train_lr_independent": f["lr_train_independent"],
+                             "heldout_lr_independent": f["lr_held_independent"]}
             sims_n = sims_after if (n,) == best_key and sims_after else _simulate_whole(c_n, rec, ids, log)
             entry["improvement"] = _improvement(rec, m_nom, metrics(rec, sims_n), held)
-            entry["uncertainty"] = _effect_stderr(f["fitter"], f["problem"], f, n, phi)
+            entry["uncertainty"] = _effect_stderr(f["fitter"], f["problem"], f, n,
+                                                  phi * max(f["correlation_train"], 1.0))
         else:
             entry["parameters"] = {}
         entry["evidence"] = _evidence(n, entry, r, mismatch, f)
@@ -955,9 +1105,11 @@ def run_diagnose_cli(args):
         raise SystemExit(f"kneeid diagnose: {out / 'report.json'} exists (use --force to replace it)")
     log = lambda s: print(s, flush=True)
     diagnose(rec, out, candidates=args.candidates, top=args.top, alpha=args.alpha, max_steps=args.max_steps,
-             candidate_steps=args.candidate_steps, profile_steps=args.profile_steps, log=log,
+             candidate_steps=args.candidate_steps, profile_steps=args.profile_steps,
+             drop_steps=args.drop_steps, log=log,
              plots=not args.no_plots)
 
 
-__all__ = ["diagnose", "diagnosis_split", "locate_mismatch", "regime", "score_candidates", "profile_start", "report_markdown",
+__all__ = ["diagnose", "diagnosis_split", "locate_mismatch", "regime", "score_candidates", "profile_start", "null_refit",
+           "correlation_factor", "report_markdown",
            "NOMINAL_GROUPS"]

@@ -256,3 +256,88 @@ def test_driven_rod_jacobian_with_an_effect_state_on_several_devices():
     c = prob.param.unpack(_theta_at(prob, {name: {"tau_s": 0.01}}), prob.base)
     sims = simulate_tests(c, rec, ["a", "b"])
     assert all(np.all(np.isfinite(s["F"])) for s in sims.values())
+
+
+def _ar1(rng, shape, rho):
+    e = rng.standard_normal(shape)
+    x = np.zeros(shape)
+    x[..., 0] = e[..., 0]
+    for t in range(1, shape[-1]):
+        x[..., t] = rho * x[..., t - 1] + np.sqrt(1.0 - rho**2) * e[..., t]
+    return x
+
+
+def test_correlation_factor_is_the_long_run_variance_ratio_along_the_fitted_change(rng):
+    """tau = d^T Omega d / (phi d^T d): for AR(1) residuals (rho 0.8) and a constant change d
+    over 50-sample windows, (1/T) sum_{t,t'} rho^|t - t'| = 8.20; white residuals 1; a change
+    alternating sign sample to sample (1 - rho) / (1 + rho) ~ 0.11 (measured 0.145 with the
+    window edges); two signals carrying the same noise and the same change 2."""
+    from kneeid.diagnose import correlation_factor
+
+    W, T, rho = 400, 50, 0.8
+    key = ("cylinder_free", ("x",), T)
+    r = _ar1(rng, (W, 1, T), rho)
+    const = np.full((W, 1, T), 0.01)
+    k = np.arange(T)
+    exact = np.sum(rho ** np.abs(k[:, None] - k[None, :])) / T
+    assert correlation_factor([(key, r)], [(key, r + const)], huber=None) == pytest.approx(exact, rel=0.08)
+    w = rng.standard_normal((W, 1, T))
+    assert correlation_factor([(key, w)], [(key, w + const)], huber=None) == pytest.approx(1.0, abs=0.06)
+    alt = 0.01 * (-1.0) ** k * np.ones((W, 1, T))
+    assert correlation_factor([(key, r)], [(key, r + alt)], huber=None) < 0.25
+    key2 = ("cylinder_free", ("p_A", "p_B"), T)
+    two = np.concatenate([w, w], axis=1)
+    assert correlation_factor([(key2, two)], [(key2, two + 0.01)], huber=None) == pytest.approx(2.0, abs=0.12)
+    with pytest.raises(ValueError, match="same windows"):
+        correlation_factor([(key, r)], [(key, r[:10])])
+
+
+def test_null_refit_hands_an_effect_the_nominal_model_can_express_back_to_the_nuisance():
+    """A uniform 7-node position table (c = 0.03 at every node) with the Stribeck levels
+    F_sf, F_cf, C_vf divided by 1.03 is exactly the nominal model: the effect is a friction
+    scale the nuisance represents. Set to its null with the nuisance left where they are, the
+    loss is many times the point's (the effect is credited with what the nuisance
+    compensated); the damped Gauss-Newton projection onto the nuisance recovers most of it,
+    and nominal-model iterations from there do at least as well as the point (measured:
+    point 1 652, naive drop 5 331, projected 1 497, + 2 iterations 114: the thesis values are
+    not this recording's optimum)."""
+    import equinox as eqx
+
+    from kneeid import thesis_circuit
+    from kneeid.diagnose import _Fitter, _problem, _theta_at, null_refit
+    from kneeid.fit import _sigmas
+    from kneeid.protocols import friction_protocols
+    from kneeid.rig import VirtualRig
+
+    protos = [p for p in friction_protocols() if p.test_id == "friction_07"]
+    rec = VirtualRig(seed=3).record(protos, output_rate_hz=100.0)
+    ids = list(rec.tests)
+    name = "position_dependent_friction"
+    levels = ("F_sf", "F_cf", "C_vf")
+    c0 = thesis_circuit()
+    scaled = c0
+    for br in ("positive", "negative"):
+        for f in levels:
+            scaled = eqx.tree_at(lambda c: getattr(getattr(c.friction, br), f), scaled,
+                                 getattr(getattr(c0.friction, br), f) / 1.03)
+    prob = _problem(scaled, [name])
+    tr = _Fitter(prob, rec, ids, _sigmas(rec, ids), 1.0)
+    free = (name,)
+    idx = prob.effect_slices[name]
+    th = _theta_at(prob, {name: {"c": [0.03] * 7}})
+    L = tr.loss(th, {}, free)
+    L_nominal = _Fitter(_problem(c0, [name]), rec, ids, _sigmas(rec, ids), 1.0).loss(
+        _theta_at(_problem(c0, [name]), {}), {}, ())
+    assert L == pytest.approx(L_nominal, rel=1e-6)                 # the same model
+    tr.lm(free).normal_equations(tr.full(th, {}, free))            # the linearisation at the point
+    naive = th.copy()
+    naive[idx] = _theta_at(prob, {})[idx]
+    L_naive = tr.loss(naive, {}, ())
+    th0, st0 = null_refit(tr, prob, free, th, {}, 0, lambda s: None)
+    assert np.all(th0[idx] == _theta_at(prob, {})[idx])
+    L_proj = tr.loss(th0, st0, ())
+    th2, st2 = null_refit(tr, prob, free, th, {}, 2, lambda s: None)
+    L2 = tr.loss(th2, st2, ())
+    assert L_naive > 2.0 * L
+    assert L_proj < L + 0.2 * (L_naive - L)
+    assert L2 < 1.1 * L

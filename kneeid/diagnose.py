@@ -791,7 +791,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         res = {"failures": failures, "combo": list(combo), "theta": th, "states": st, "loss": L, "loss_held": Lh, "k": k,
                "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
                "lr_train": lr, "lr_held": lr_h, "lr_train_independent": lr_iid, "lr_held_independent": lr_h_iid,
-               "correlation_train": tau, "correlation_heldout": tau_h, "theta_null": th_null, "states_null": st_null,
+               "correlation_train": tau, "correlation_heldout": tau_h,
                "critical": crit, "problem": cp, "fitter": tr, "held_fitter": held_fitter, "states_held": sh,
                "circuit": c_fit, "resolved": resolved,
                "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile],

@@ -57,6 +57,8 @@ from .signals import moving_average
 #: quantities; u_neutral is held: freeing it is the valve_null_offset candidate).
 NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.beta", "friction", "cylinder.dead_volumes", "effects")
 _PIN = 1e12
+#: LM iterations of a held-out prediction (window states and the parameters its prior frees).
+HELDOUT_STEPS = 8
 #: Start of a candidate's fit: its probe magnitude times these factors (and its score estimate
 #: times the first three), each with the nuisance parameters re-fitted, magnitude held, before
 #: the best is released (:func:`profile_start`).
@@ -271,17 +273,28 @@ class _Fitter:
     def n_residuals(self) -> int:
         return int(sum(b.mask.sum() * len(b.targets) for b in self.batches))
 
-    def heldout_loss(self, theta, free=(), steps: int = 4, states=None, over=None) -> float:
-        """Data loss on these (held-out) windows with every parameter fixed at ``theta`` and
-        only the window initial states re-estimated (a few LM iterations from the measured
-        states, or from ``states``): prediction of tests the parameters never saw, judged like
-        the fitted ones. (Globals are held only by a fitter made with ``pin_globals``.)"""
-        return self.heldout_fit(theta, free, steps, states, over)[0]
+    def heldout_loss(self, theta, free=(), steps: int = HELDOUT_STEPS, states=None, over=None,
+                     prior=None) -> float:
+        """Loss on these (held-out) windows of the parameters ``theta`` fitted to other tests:
+        prediction of tests the parameters never saw, judged like the fitted ones. The window
+        initial states are re-estimated (LM iterations from the measured states, or from
+        ``states``); with ``prior`` (:func:`posterior_precision` of the fit that gave
+        ``theta``), so are the parameters not pinned in it, each held to ``theta`` by what the
+        fitted tests know of it: the loss is then data + 1/2 (theta' - theta)^T prior
+        (theta' - theta) at the re-fitted theta', the predictive fit of a model whose training
+        has become its prior. Without ``prior``, every parameter stays at ``theta`` (globals
+        are held only by a fitter made with ``pin_globals``)."""
+        return self.heldout_fit(theta, free, steps, states, over, prior)[0]
 
-    def heldout_fit(self, theta, free=(), steps: int = 4, states=None, over=None) -> tuple:
-        """(:meth:`heldout_loss`, the re-estimated window states)."""
-        th, st, _, _, _ = self.run(theta, states or {}, free, steps, lambda s: None)
-        return self.loss(theta, st, free, over), st
+    def heldout_fit(self, theta, free=(), steps: int = HELDOUT_STEPS, states=None, over=None,
+                    prior=None) -> tuple:
+        """(:meth:`heldout_loss`, the re-estimated window states, the re-estimated theta)."""
+        th, st, _, _, _ = self.run(theta, states or {}, free, steps, lambda s: None, prior=prior)
+        if prior is None:
+            return self.loss(theta, st, free, over), st, np.asarray(theta)
+        d = th - np.asarray(theta)
+        soft = np.where(np.diag(prior) >= 1e10, 0.0, 1.0)  # the pins hold their entries exactly
+        return self.loss(th, st, free, over) + 0.5 * float((soft * d) @ prior @ (soft * d)), st, th
 
     def residual_blocks(self, theta, states, free=(), over=None) -> list:
         """Normalised residuals at ``theta`` of the windows ``over`` (default: those in this
@@ -302,13 +315,16 @@ class _Fitter:
             out.append(((b.configuration, tuple(names), T), np.asarray(r)[act].reshape(-1, len(names), T)))
         return out
 
-    def run(self, theta, states, free, max_steps, log, hold=None):
+    def run(self, theta, states, free, max_steps, log, hold=None, prior=None):
         """``max_steps`` LM iterations from ``theta`` and window ``states`` with the candidates
-        ``free`` trained; ``hold``: further entries of theta held at their start values."""
+        ``free`` trained; ``hold``: further entries of theta held at their start values;
+        ``prior``: a precision (P x P) about ``theta`` in place of this fitter's pins."""
         lm = self.lm(free)
         lm.set_start(theta)  # pins hold the start values
         full = self.full(theta, states, free)
         Q = lm.Q
+        if prior is not None:
+            lm.Q = np.asarray(prior, float)
         if hold is not None and len(hold):
             lm.Q = Q.copy()
             lm.Q[hold, hold] += _PIN
@@ -319,6 +335,34 @@ class _Fitter:
         P = len(self.prob.names)
         new_states = dict(zip(lm.local_names, np.asarray(full[P:]).tolist()))
         return np.asarray(full[:P]), new_states, history, it, converged
+
+
+def posterior_precision(fitter: _Fitter, free, theta, states, phi: float, pin=()) -> np.ndarray:
+    """What the fitted tests know of each parameter near a fit (``theta``, window ``states``
+    of ``fitter`` with the candidates ``free`` trained): the precision (P x P, theta units)
+    J^T J / phi of the data with the window states marginalised (the Schur complement of their
+    block, their prior included), at the fit's last linearisation, or at the point when that
+    is not of this fit. Entries pinned in the fit, and the effect parameters ``pin``, get the
+    pin precision: the held-out prediction of :meth:`_Fitter.heldout_loss` holds them exactly,
+    and re-estimates the rest only as far as the fitted tests left them undetermined (an
+    orifice level only held-out tests use, a table entry a few free-rod windows brush)."""
+    lm = fitter.lm(tuple(free))
+    full = np.asarray(fitter.full(theta, states, tuple(free)))
+    P = len(fitter.prob.names)
+    last = lm.last_data
+    if last is None or len(last[0]) != len(full) or np.linalg.norm(last[0] - full) > 0.05 * np.linalg.norm(full):
+        lm.normal_equations(jnp.asarray(full), prior=False)
+    A = lm.last_data[2]
+    All = A[P:, P:] + np.diag(lm.prior_w)
+    H = A[:P, :P] - A[:P, P:] @ np.linalg.solve(All, A[P:, :P]) if len(All) else A[:P, :P].copy()
+    H = 0.5 * (H + H.T) / phi
+    pinned = np.diag(lm.Q) >= 1e10
+    for n in pin:
+        pinned[fitter.prob.effect_slices[n]] = True
+    H[pinned, :] = 0.0
+    H[:, pinned] = 0.0
+    H[pinned, pinned] = _PIN
+    return H
 
 
 def _transfer(theta_src, names_src, names_dst, theta_dst) -> np.ndarray:
@@ -683,7 +727,12 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     fit_train = _Fitter(prob, rec, train, sigmas, window)
     nom_held = _Fitter(nom_prob, rec, held, sigmas, window, pin_globals=True) if held else None
     L_nom = nom_train.loss(th_n, states)
-    L_held_nom = nom_held.heldout_loss(th_n) if nom_held else 0.0
+    n_train = nom_train.n_residuals()
+    phi = max(2.0 * L_nom / max(n_train, 1), 1e-12)
+    # Held-out predictions re-estimate what the fitted tests leave undetermined, held to the
+    # fit by what they do determine (posterior_precision).
+    L_held_nom = (nom_held.heldout_loss(th_n, prior=posterior_precision(nom_train, (), th_n, states, phi))
+                  if nom_held else 0.0)
     if nom_train.lm(()).failures:
         log(f"  nominal fit: {len(nom_train.lm(()).failures)} window(s) left out (solve failed); every model is "
             "compared over the windows left")
@@ -709,13 +758,12 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
 
     # 4. modelling --------------------------------------------------------------------
     log("step 4: fitting the top candidates, warm-started from the nominal fit")
-    n_train = fit_train.n_residuals()
     n_held = nom_held.n_residuals() if nom_held else 0
-    phi = max(2.0 * L_nom / max(n_train, 1), 1e-12)
     phi_h = max(2.0 * L_held_nom / max(n_held, 1), 1e-12) if n_held else 1.0
     log("  nominal control fit (no candidate) for the same iterations")
     th_c, st_c, _, _, _ = nom_train.run(th_n, states, (), candidate_steps, lambda s: log("    " + s))
-    L_held_ctrl, sh_ctrl = nom_held.heldout_fit(th_c) if nom_held else (0.0, {})
+    L_held_ctrl, sh_ctrl, thh_ctrl = (nom_held.heldout_fit(th_c, prior=posterior_precision(nom_train, (), th_c, st_c, phi))
+                                      if nom_held else (0.0, {}, th_c))
     # Every model's loss is taken over the windows the control fit kept.
     ref = nom_train.windows()
     ref_h = nom_held.windows() if nom_held else None
@@ -749,7 +797,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         th, st, hist_c, it_c, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: log("    " + s))
         L = tr.loss(th, st, tuple(combo), over=ref)
         held_fitter = _Fitter(cp, rec, held, sigmas, window, pin_globals=True) if held else None
-        Lh, sh = held_fitter.heldout_fit(th, tuple(combo), over=ref_h) if held else (L_held_ctrl, {})
+        Lh, sh, thh = (held_fitter.heldout_fit(th, tuple(combo), over=ref_h,
+                                               prior=posterior_precision(tr, combo, th, st, phi, pin=combo))
+                       if held else (L_held_ctrl, {}, th))
         # The null model's loss is the best of two nominal-model fits: the control fit, and the
         # nominal model re-fitted from the candidate's fit, the effect set back to its null and
         # its projection onto the nuisance parameters taken over by them (:func:`null_refit`).
@@ -757,7 +807,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # control fit); a gain that stays when the effect itself is removed is not the effect's.
         th_null, st_null = null_refit(tr, cp, combo, th, st, drop_steps, lambda s: log("    drop: " + s))
         L_drop = tr.loss(th_null, st_null, (), over=ref)
-        Lh_drop, sh_drop = (held_fitter.heldout_fit(th_null, (), over=ref_h) if held else (L_held_ctrl, {}))
+        Lh_drop, sh_drop, thh_drop = (held_fitter.heldout_fit(th_null, (), over=ref_h,
+                                                              prior=posterior_precision(tr, (), th_null, st_null, phi))
+                                      if held else (L_held_ctrl, {}, th_null))
         # Residuals of the better null model, for the correlation of the comparison.
         if L_drop < L_ctrl:
             L0, r0 = L_drop, tr.residual_blocks(th_null, st_null, (), over=ref)
@@ -766,13 +818,13 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         if not held:
             Lh0, rh0 = Lh_drop, None
         elif Lh_drop < L_held_ctrl:
-            Lh0, rh0 = Lh_drop, held_fitter.residual_blocks(th_null, sh_drop, (), over=ref_h)
+            Lh0, rh0 = Lh_drop, held_fitter.residual_blocks(thh_drop, sh_drop, (), over=ref_h)
         else:
-            Lh0, rh0 = L_held_ctrl, nom_held.residual_blocks(th_c, sh_ctrl, (), over=ref_h)
+            Lh0, rh0 = L_held_ctrl, nom_held.residual_blocks(thh_ctrl, sh_ctrl, (), over=ref_h)
         k = int(sum(len(cp.effect_slices[n]) for n in combo))
         finite = np.isfinite(L) and np.isfinite(Lh)
         tau = correlation_factor(tr.residual_blocks(th, st, tuple(combo), over=ref), r0) if finite else 1.0
-        tau_h = (correlation_factor(held_fitter.residual_blocks(th, sh, tuple(combo), over=ref_h), rh0)
+        tau_h = (correlation_factor(held_fitter.residual_blocks(thh, sh, tuple(combo), over=ref_h), rh0)
                  if held and finite else 1.0)
         lr_iid = 2.0 * (L0 - L) / phi
         lr_h_iid = 2.0 * (Lh0 - Lh) / phi_h
@@ -793,6 +845,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                "lr_train": lr, "lr_held": lr_h, "lr_train_independent": lr_iid, "lr_held_independent": lr_h_iid,
                "correlation_train": tau, "correlation_heldout": tau_h,
                "critical": crit, "problem": cp, "fitter": tr, "held_fitter": held_fitter, "states_held": sh,
+               "theta_held": thh,
                "circuit": c_fit, "resolved": resolved,
                "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile],
                "accepted": bool(lr >= crit and (lr_h >= crit if held else True) and resolved)}
@@ -833,8 +886,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                                                        (acc[0],), over=ref))
             if held:
                 tau2_h = correlation_factor(
-                    fp["held_fitter"].residual_blocks(fp["theta"], fp["states_held"], pair, over=ref_h),
-                    single["held_fitter"].residual_blocks(single["theta"], single["states_held"], (acc[0],),
+                    fp["held_fitter"].residual_blocks(fp["theta_held"], fp["states_held"], pair, over=ref_h),
+                    single["held_fitter"].residual_blocks(single["theta_held"], single["states_held"], (acc[0],),
                                                           over=ref_h))
         lr2 = 2.0 * (single["loss"] - fp["loss"]) / phi / max(tau2, 1.0)
         lr2_h = 2.0 * (single["loss_held"] - fp["loss_held"]) / phi_h / max(tau2_h, 1.0)

@@ -341,3 +341,49 @@ def test_null_refit_hands_an_effect_the_nominal_model_can_express_back_to_the_nu
     assert L_naive > 2.0 * L
     assert L_proj < L + 0.2 * (L_naive - L)
     assert L2 < 1.1 * L
+
+
+def test_heldout_prediction_refits_what_the_fitted_tests_leave_undetermined():
+    """Two vessel tests fitted (A charging at 7.0 and 7.4 V), one held out (7.2 V): the held
+    test's table node (A_inlet at 7.2 V) is one no fitted window visits, the vessel pressure
+    sensor's offset one all of them determine. The fit's posterior precision is zero on the
+    unvisited node and positive on the offset; a held-out prediction with it as prior
+    re-estimates a wrong value of the unvisited node (the loss of the plain prediction,
+    parameters held, rises many times more) and holds a wrong offset to what the fitted tests
+    know of it: with q = 1/2 d^2 H the fitted tests' and p the held test's own quadratic form
+    (the rise of the plain prediction), the predictive loss rises by q p / (q + p), the
+    minimum over the offset of the two quadratics (measured: q 12.5, p 7.99, rise 4.873
+    against 4.874; base 120.5, the wrong node: plain 6 619, predictive 120.1)."""
+    from kneeid import thesis_circuit
+    from kneeid.diagnose import _Fitter, _problem, _theta_at, posterior_precision
+    from kneeid.fit import _sigmas
+    from kneeid.protocols import orifice_protocols
+    from kneeid.rig import VirtualRig
+
+    ids = ["orifice_A_charge_7p0", "orifice_A_charge_7p2", "orifice_A_charge_7p4"]
+    rec = VirtualRig(seed=11).record([p for p in orifice_protocols() if p.test_id in ids], output_rate_hz=200.0)
+    train, held = [ids[0], ids[2]], [ids[1]]
+    prob = _problem(thesis_circuit(), [])
+    sig = _sigmas(rec, ids)
+    tr = _Fitter(prob, rec, train, sig, 1.0)
+    th, st, _, _, _ = tr.run(_theta_at(prob, {}), {}, (), 3, lambda s: None)
+    H = posterior_precision(tr, (), th, st, 1.0)
+    k_node = prob.names.index("valve.A_inlet.A_eff[36]")
+    k_vol = prob.names.index("effects.sensor_offsets.o_p_vessel")
+    assert H[k_node, k_node] == 0.0
+    assert H[k_vol, k_vol] > 0.0 and H[prob.names.index("valve.A_inlet.A_eff[35]")].any()
+    fh = _Fitter(prob, rec, held, sig, 1.0, pin_globals=True)
+    base = fh.heldout_loss(th, prior=H)
+    node = th.copy()
+    node[k_node] += 0.3
+    plain, pred = fh.heldout_loss(node), fh.heldout_loss(node, prior=H)
+    assert plain > base + 100.0
+    assert pred - base < 0.05 * (plain - base)
+    vol = th.copy()
+    d = 5.0 / np.sqrt(H[k_vol, k_vol])        # 1/2 d^2 H = 12.5
+    vol[k_vol] += d
+    q = 0.5 * d * d * H[k_vol, k_vol]
+    rise = fh.heldout_loss(vol, prior=H) - base
+    p = fh.heldout_loss(vol) - fh.heldout_loss(th)   # 1/2 d^2 H_held: what the held test knows
+    assert p > 0.1 * q
+    assert rise == pytest.approx(q * p / (q + p), rel=0.05)

@@ -38,6 +38,7 @@ and figures beside it.
 """
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 
@@ -363,6 +364,31 @@ def posterior_precision(fitter: _Fitter, free, theta, states, phi: float, pin=()
     H[:, pinned] = 0.0
     H[pinned, pinned] = _PIN
     return H
+
+
+def _cached(path: Path | None, key: np.ndarray, compute, log=print) -> list:
+    """Points (theta, window states) of a long step of the diagnosis, kept in ``path`` so a
+    rerun into the same folder (after a crash, or with other acceptance settings) does not
+    refit them: loaded when the file's ``key`` (what the step started from and its settings)
+    equals ``key``, else ``compute()`` (a list of (theta, states)) and saved atomically."""
+    key = np.asarray(key, float)
+    if path is not None and path.exists():
+        z = np.load(path)
+        if z["key"].shape == key.shape and np.array_equal(z["key"], key):
+            log(f"  resumed from {path}")
+            return [(np.asarray(z[f"theta{i}"]), dict(zip([str(n) for n in z[f"names{i}"]], z[f"values{i}"].tolist())))
+                    for i in range(int(z["n"]))]
+    points = compute()
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {"key": key, "n": len(points)}
+        for i, (th, st) in enumerate(points):
+            arrays |= {f"theta{i}": np.asarray(th), f"names{i}": np.asarray(list(st), dtype=str),
+                       f"values{i}": np.asarray(list(st.values()), float)}
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        np.savez(tmp, **arrays)
+        tmp.replace(path)
+    return points
 
 
 def _transfer(theta_src, names_src, names_dst, theta_dst) -> np.ndarray:
@@ -761,7 +787,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     n_held = nom_held.n_residuals() if nom_held else 0
     phi_h = max(2.0 * L_held_nom / max(n_held, 1), 1e-12) if n_held else 1.0
     log("  nominal control fit (no candidate) for the same iterations")
-    th_c, st_c, _, _, _ = nom_train.run(th_n, states, (), candidate_steps, lambda s: log("    " + s))
+    [(th_c, st_c)] = _cached(out / "fits" / "control.npz" if out is not None else None,
+                             np.concatenate([th_n, [candidate_steps]]),
+                             lambda: [nom_train.run(th_n, states, (), candidate_steps, lambda s: log("    " + s))[:2]],
+                             log)
     L_held_ctrl, sh_ctrl, thh_ctrl = (nom_held.heldout_fit(th_c, prior=posterior_precision(nom_train, (), th_c, st_c, phi))
                                       if nom_held else (0.0, {}, th_c))
     # Every model's loss is taken over the windows the control fit kept.
@@ -780,21 +809,37 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         cp = _problem(control, list(combo))
         tr = _Fitter(cp, rec, train, sigmas, window)
         profile = []
-        if len(combo) == 1:
-            n = combo[0]
-            profile = profile_start(tr, cp, n, st_c, by_name[n]["estimate"], ref, profile_steps, log)
-            ok = [p for p in profile if np.isfinite(p["loss"])]
-            best = min(ok, key=lambda p: p["loss"]) if ok else profile[0]
-            th0, st0 = best["theta"], best["states"]
-        else:
-            # A pair starts from its members' own fits: one member's fit (nuisance parameters
-            # and magnitude) with the other at its null or at its own fitted magnitude,
-            # whichever start fits best (fitted alone, each may have absorbed part of the other).
-            starts = _pair_starts(combo, fits, cp, _theta_at(cp, {}))
-            losses = [tr.loss(th_s, st_s, tuple(combo), over=ref) for th_s, st_s in starts]
-            k_best = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
-            th0, st0 = starts[k_best]
-        th, st, hist_c, it_c, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: log("    " + s))
+
+        def fit():
+            nonlocal profile
+            if len(combo) == 1:
+                n = combo[0]
+                profile = profile_start(tr, cp, n, st_c, by_name[n]["estimate"], ref, profile_steps, log)
+                ok = [p for p in profile if np.isfinite(p["loss"])]
+                best = min(ok, key=lambda p: p["loss"]) if ok else profile[0]
+                th0, st0 = best["theta"], best["states"]
+            else:
+                # A pair starts from its members' own fits: one member's fit (nuisance
+                # parameters and magnitude) with the other at its null or at its own fitted
+                # magnitude, whichever start fits best (fitted alone, each may have absorbed
+                # part of the other).
+                starts = _pair_starts(combo, fits, cp, _theta_at(cp, {}))
+                losses = [tr.loss(th_s, st_s, tuple(combo), over=ref) for th_s, st_s in starts]
+                k_best = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
+                th0, st0 = starts[k_best]
+            th, st, _, _, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: log("    " + s))
+            if kept is not None:
+                _write_json(kept.with_suffix(".profile.json"), {"profile": [
+                    {k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile]})
+            # The null model re-fitted from the candidate's fit (see below).
+            return [(th, st), null_refit(tr, cp, combo, th, st, drop_steps, lambda s: log("    drop: " + s))]
+
+        kept = out / "fits" / ("+".join(combo) + ".npz") if out is not None else None
+        key = np.concatenate([th_c, [candidate_steps, profile_steps, drop_steps]]
+                             + ([fits[(m,)]["theta"] for m in combo] if len(combo) > 1 else []))
+        [(th, st), (th_null, st_null)] = _cached(kept, key, fit, log)
+        if not profile and kept is not None and kept.with_suffix(".profile.json").exists():
+            profile = json.loads(kept.with_suffix(".profile.json").read_text())["profile"]
         L = tr.loss(th, st, tuple(combo), over=ref)
         held_fitter = _Fitter(cp, rec, held, sigmas, window, pin_globals=True) if held else None
         Lh, sh, thh = (held_fitter.heldout_fit(th, tuple(combo), over=ref_h,
@@ -805,7 +850,6 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # its projection onto the nuisance parameters taken over by them (:func:`null_refit`).
         # A candidate fit also moves the nuisance parameters (and runs more iterations than the
         # control fit); a gain that stays when the effect itself is removed is not the effect's.
-        th_null, st_null = null_refit(tr, cp, combo, th, st, drop_steps, lambda s: log("    drop: " + s))
         L_drop = tr.loss(th_null, st_null, (), over=ref)
         Lh_drop, sh_drop, thh_drop = (held_fitter.heldout_fit(th_null, (), over=ref_h,
                                                               prior=posterior_precision(tr, (), th_null, st_null, phi))

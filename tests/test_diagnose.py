@@ -387,3 +387,27 @@ def test_heldout_prediction_refits_what_the_fitted_tests_leave_undetermined():
     p = fh.heldout_loss(vol) - fh.heldout_loss(th)   # 1/2 d^2 H_held: what the held test knows
     assert p > 0.1 * q
     assert rise == pytest.approx(q * p / (q + p), rel=0.05)
+
+
+def test_long_steps_are_kept_and_resumed_only_from_the_same_start(tmp_path):
+    """A rerun into the same folder loads a step's points instead of recomputing them when it
+    starts from the same point with the same settings, and recomputes (and overwrites) when
+    not; no temporary file is left behind."""
+    from kneeid.diagnose import _cached
+
+    calls = []
+
+    def compute(v):
+        calls.append(v)
+        return [(np.array([v, 2.0]), {"window_state[a].p1": v}), (np.zeros(3), {})]
+
+    path = tmp_path / "fits" / "x.npz"
+    first = _cached(path, np.array([1.0, 8.0]), lambda: compute(1.0), lambda s: None)
+    again = _cached(path, np.array([1.0, 8.0]), lambda: compute(5.0), lambda s: None)
+    assert calls == [1.0]
+    np.testing.assert_array_equal(again[0][0], first[0][0])
+    assert again[0][1] == {"window_state[a].p1": 1.0} and again[1][1] == {}
+    other = _cached(path, np.array([1.0, 4.0]), lambda: compute(3.0), lambda s: None)
+    assert calls == [1.0, 3.0] and other[0][0][0] == 3.0
+    assert _cached(path, np.array([1.0, 4.0, 0.0]), lambda: compute(7.0), lambda s: None)[0][0][0] == 7.0
+    assert sorted(p.name for p in path.parent.iterdir()) == ["x.npz"]

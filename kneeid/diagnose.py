@@ -342,8 +342,7 @@ def posterior_precision(fitter: _Fitter, free, theta, states, phi: float, pin=()
     """What the fitted tests know of each parameter near a fit (``theta``, window ``states``
     of ``fitter`` with the candidates ``free`` trained): the precision (P x P, theta units)
     J^T J / phi of the data with the window states marginalised (the Schur complement of their
-    block, their prior included), at the fit's last linearisation, or at the point when that
-    is not of this fit. Entries pinned in the fit, and the effect parameters ``pin``, get the
+    block, their prior included), at the point. Entries pinned in the fit, and the effect parameters ``pin``, get the
     pin precision: the held-out prediction of :meth:`_Fitter.heldout_loss` holds them exactly,
     and re-estimates the rest only as far as the fitted tests left them undetermined (an
     orifice level only held-out tests use, a table entry a few free-rod windows brush)."""
@@ -351,7 +350,9 @@ def posterior_precision(fitter: _Fitter, free, theta, states, phi: float, pin=()
     full = np.asarray(fitter.full(theta, states, tuple(free)))
     P = len(fitter.prob.names)
     last = lm.last_data
-    if last is None or len(last[0]) != len(full) or np.linalg.norm(last[0] - full) > 0.05 * np.linalg.norm(full):
+    # At the point itself, not at the fit's last linearisation (usually the step before): a
+    # rerun that resumes the point from its checkpoint must give the same held-out losses.
+    if last is None or len(last[0]) != len(full) or not np.array_equal(last[0], full):
         lm.normal_equations(jnp.asarray(full), prior=False)
     A = lm.last_data[2]
     All = A[P:, P:] + np.diag(lm.prior_w)
@@ -799,6 +800,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     L_ctrl = nom_train.loss(th_c, st_c, over=ref)
     control = nom_prob.param.unpack(jnp.asarray(th_c), nom_prob.base)
     fits = {}
+    #: The nominal-model fits a candidate can be judged against (see below).
+    nulls = [{"model": "nominal control fit", "loss": L_ctrl, "loss_held": L_held_ctrl,
+              "r": nom_train.residual_blocks(th_c, st_c, (), over=ref),
+              "r_held": nom_held.residual_blocks(thh_ctrl, sh_ctrl, (), over=ref_h) if held else None}]
     chosen = [r["effect"] for r in ranking[:top]]
     by_name = {r["effect"]: r for r in ranking}
     done = []
@@ -845,94 +850,106 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         Lh, sh, thh = (held_fitter.heldout_fit(th, tuple(combo), over=ref_h,
                                                prior=posterior_precision(tr, combo, th, st, phi, pin=combo))
                        if held else (L_held_ctrl, {}, th))
-        # The null model's loss is the best of two nominal-model fits: the control fit, and the
-        # nominal model re-fitted from the candidate's fit, the effect set back to its null and
-        # its projection onto the nuisance parameters taken over by them (:func:`null_refit`).
-        # A candidate fit also moves the nuisance parameters (and runs more iterations than the
+        # The nominal model re-fitted from the candidate's fit, the effect set back to its null
+        # and its projection onto the nuisance parameters taken over by them (null_refit): a
+        # candidate fit also moves the nuisance parameters (and runs more iterations than the
         # control fit); a gain that stays when the effect itself is removed is not the effect's.
         L_drop = tr.loss(th_null, st_null, (), over=ref)
         Lh_drop, sh_drop, thh_drop = (held_fitter.heldout_fit(th_null, (), over=ref_h,
                                                               prior=posterior_precision(tr, (), th_null, st_null, phi))
                                       if held else (L_held_ctrl, {}, th_null))
-        # Residuals of the better null model, for the correlation of the comparison.
-        if L_drop < L_ctrl:
-            L0, r0 = L_drop, tr.residual_blocks(th_null, st_null, (), over=ref)
-        else:
-            L0, r0 = L_ctrl, nom_train.residual_blocks(th_c, st_c, (), over=ref)
-        if not held:
-            Lh0, rh0 = Lh_drop, None
-        elif Lh_drop < L_held_ctrl:
-            Lh0, rh0 = Lh_drop, held_fitter.residual_blocks(thh_drop, sh_drop, (), over=ref_h)
-        else:
-            Lh0, rh0 = L_held_ctrl, nom_held.residual_blocks(thh_ctrl, sh_ctrl, (), over=ref_h)
         k = int(sum(len(cp.effect_slices[n]) for n in combo))
         finite = np.isfinite(L) and np.isfinite(Lh)
-        tau = correlation_factor(tr.residual_blocks(th, st, tuple(combo), over=ref), r0) if finite else 1.0
-        tau_h = (correlation_factor(held_fitter.residual_blocks(thh, sh, tuple(combo), over=ref_h), rh0)
-                 if held and finite else 1.0)
-        lr_iid = 2.0 * (L0 - L) / phi
-        lr_h_iid = 2.0 * (Lh0 - Lh) / phi_h
-        lr = lr_iid / max(tau, 1.0)
-        lr_h = lr_h_iid / max(tau_h, 1.0)
-        crit = _chi2_quantile(1.0 - alpha, k)
         c_fit = cp.param.unpack(jnp.asarray(th), cp.base)
         # A magnitude below what the data resolve (e.g. a delay of a hundredth of a sample) is
         # not a finding, whatever it does to the loss.
         resolved = all(e.resolved() for e in c_fit.effects if e.name in combo)
         failures = tr.lm(tuple(combo)).failures + (held_fitter.lm(tuple(combo)).failures if held else [])
-        if not np.isfinite(L) or not np.isfinite(Lh):
+        if not finite:
             log(f"  {'+'.join(combo)}: the fit failed on windows the control fit kept ("
                 + "; ".join(f"{f['window']}: {f['solver']}" for f in failures[:3]) + ("; ..." if len(failures) > 3 else "")
                 + "); rejected")
+        # Residuals (for the correlation of each comparison), taken now: the compiled
+        # functions are released after each fit.
+        finite_drop = np.isfinite(L_drop) and np.isfinite(Lh_drop)
         res = {"failures": failures, "combo": list(combo), "theta": th, "states": st, "loss": L, "loss_held": Lh, "k": k,
                "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
-               "lr_train": lr, "lr_held": lr_h, "lr_train_independent": lr_iid, "lr_held_independent": lr_h_iid,
-               "correlation_train": tau, "correlation_heldout": tau_h,
-               "critical": crit, "problem": cp, "fitter": tr, "held_fitter": held_fitter, "states_held": sh,
-               "theta_held": thh,
-               "circuit": c_fit, "resolved": resolved,
-               "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile],
-               "accepted": bool(lr >= crit and (lr_h >= crit if held else True) and resolved)}
+               "critical": _chi2_quantile(1.0 - alpha, k), "problem": cp, "fitter": tr, "circuit": c_fit,
+               "resolved": resolved, "finite": finite,
+               "r": tr.residual_blocks(th, st, tuple(combo), over=ref) if finite else None,
+               "r_held": (held_fitter.residual_blocks(thh, sh, tuple(combo), over=ref_h) if held and finite else None),
+               "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile]}
+        nulls.append({"model": "nominal re-fitted from the " + "+".join(combo) + " fit", "loss": L_drop,
+                      "loss_held": Lh_drop,
+                      "r": tr.residual_blocks(th_null, st_null, (), over=ref) if finite_drop else None,
+                      "r_held": (held_fitter.residual_blocks(thh_drop, sh_drop, (), over=ref_h)
+                                 if held and finite_drop else None)})
         log(f"  {'+'.join(combo):40s} loss {L:.1f} (control {L_ctrl:.1f}, effect removed {L_drop:.1f}); "
             f"held out {Lh:.1f} ({L_held_ctrl:.1f}, {Lh_drop:.1f})")
-        log(f"  {'':40s} correlation factor tau {tau:.2f} (fitted), {tau_h:.2f} (held out); "
+        _release_compiled()
+        return res
+
+    def judge(res, null):
+        """The likelihood-ratio tests of a fitted candidate against the null model ``null``."""
+        combo, L, Lh = res["combo"], res["loss"], res["loss_held"]
+        tau = correlation_factor(res["r"], null["r"]) if res["finite"] else 1.0
+        tau_h = correlation_factor(res["r_held"], null["r_held"]) if held and res["finite"] else 1.0
+        lr_iid = 2.0 * (null["loss"] - L) / phi
+        lr_h_iid = 2.0 * (null["loss_held"] - Lh) / phi_h
+        lr, lr_h = lr_iid / max(tau, 1.0), lr_h_iid / max(tau_h, 1.0)
+        crit = res["critical"]
+        res |= {"lr_train": lr, "lr_held": lr_h, "lr_train_independent": lr_iid, "lr_held_independent": lr_h_iid,
+                "correlation_train": tau, "correlation_heldout": tau_h, "null_model": null["model"],
+                "null_loss": null["loss"], "null_loss_heldout": null["loss_held"],
+                # Akaike's criterion on the fitted tests plus the held-out tests' deviance
+                # (predicted, nothing to penalise): how accepted candidates that are not
+                # nested in each other are ranked.
+                "criterion": 2.0 * L / phi + 2.0 * res["k"] + (2.0 * Lh / phi_h if held else 0.0),
+                "accepted": bool(res["finite"] and lr >= crit and (lr_h >= crit if held else True)
+                                 and res["resolved"])}
+        log(f"  {'+'.join(combo):40s} against the {null['model']} (loss {null['loss']:.1f}, held out "
+            f"{null['loss_held']:.1f}): correlation factor tau {tau:.2f} (fitted), {tau_h:.2f} (held out); "
             f"LR as if independent {lr_iid:.1f}, {lr_h_iid:.1f}")
         log(f"  {'':40s} train LR {lr:10.1f}  held-out LR {lr_h:10.1f}  (chi2 crit {crit:.1f}, "
-            f"k {k}){'' if resolved else ', magnitude below resolution'} -> "
+            f"k {res['k']}){'' if res['resolved'] else ', magnitude below resolution'} -> "
             f"{'accepted' if res['accepted'] else 'rejected'}")
-        _release_compiled()
         if out is not None:  # partial results of a long run are kept
             done.append({k: res[k] for k in ("combo", "loss", "loss_held", "loss_effect_removed",
                                               "loss_held_effect_removed", "k", "lr_train", "lr_held", "lr_train_independent",
                                               "lr_held_independent", "correlation_train", "correlation_heldout", "critical",
+                                              "null_model", "null_loss", "null_loss_heldout", "criterion",
                                               "resolved", "accepted", "profile", "failures")} | {"parameters": {
                 e.name: e.values() for e in res["circuit"].effects if e.name in combo}})
             _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,
                                                       "fits": done})
-        return res
 
     for n in chosen:
         fits[(n,)] = fit_combo((n,))
+    # One null model for every candidate: of the nominal-model fits at hand (the control fit
+    # and each candidate's null refit), the one that fits the fitted tests best -- chosen on
+    # them, not on the held-out tests. Each candidate judged against its own refit would be
+    # judged against a different (and often a worse) nominal model than its rivals.
+    finite_nulls = [m for m in nulls if np.isfinite(m["loss"]) and np.isfinite(m["loss_held"]) and m["r"] is not None]
+    null = min(finite_nulls or nulls[:1], key=lambda m: m["loss"])
+    log(f"  null model: the {null['model']} (loss {null['loss']:.1f}, held out {null['loss_held']:.1f})")
+    for n in chosen:
+        judge(fits[(n,)], null)
     acc = [n for n in chosen if fits[(n,)]["accepted"]]
-    acc.sort(key=lambda n: -fits[(n,)]["lr_held"])
+    acc.sort(key=lambda n: fits[(n,)]["criterion"])
     conclusion_effects = acc[:1]
     if len(acc) >= 2:
         pair = tuple(acc[:2])
         fits[pair] = fit_combo(pair)
+        judge(fits[pair], null)
         single = fits[(acc[0],)]
         k2 = fits[pair]["k"] - single["k"]
         crit2 = _chi2_quantile(1.0 - alpha, k2)
         fp = fits[pair]
         tau2 = tau2_h = 1.0
-        if np.isfinite(fp["loss"]) and np.isfinite(fp["loss_held"]):
-            tau2 = correlation_factor(fp["fitter"].residual_blocks(fp["theta"], fp["states"], pair, over=ref),
-                                      single["fitter"].residual_blocks(single["theta"], single["states"],
-                                                                       (acc[0],), over=ref))
+        if fp["finite"]:
+            tau2 = correlation_factor(fp["r"], single["r"])
             if held:
-                tau2_h = correlation_factor(
-                    fp["held_fitter"].residual_blocks(fp["theta_held"], fp["states_held"], pair, over=ref_h),
-                    single["held_fitter"].residual_blocks(single["theta_held"], single["states_held"], (acc[0],),
-                                                          over=ref_h))
+                tau2_h = correlation_factor(fp["r_held"], single["r_held"])
         lr2 = 2.0 * (single["loss"] - fp["loss"]) / phi / max(tau2, 1.0)
         lr2_h = 2.0 * (single["loss_held"] - fp["loss_held"]) / phi_h / max(tau2_h, 1.0)
         log(f"  second effect given the first: correlation factor tau {tau2:.2f} (fitted), {tau2_h:.2f} (held out)")
@@ -963,7 +980,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                              "alpha": alpha, "df": f["k"], "overdispersion_train": phi, "overdispersion_heldout": phi_h,
                              "correlation_train": f["correlation_train"], "correlation_heldout": f["correlation_heldout"],
                              "train_lr_independent": f["lr_train_independent"],
-                             "heldout_lr_independent": f["lr_held_independent"]}
+                             "heldout_lr_independent": f["lr_held_independent"], "null_model": f["null_model"],
+                             "null_loss": f["null_loss"], "null_loss_heldout": f["null_loss_heldout"],
+                             "criterion": f["criterion"]}
             sims_n = sims_after if (n,) == best_key and sims_after else _simulate_whole(c_n, rec, ids, log)
             entry["improvement"] = _improvement(rec, m_nom, metrics(rec, sims_n), held)
             entry["uncertainty"] = _effect_stderr(f["fitter"], f["problem"], f, n,

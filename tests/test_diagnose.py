@@ -352,8 +352,8 @@ def test_heldout_prediction_refits_what_the_fitted_tests_leave_undetermined():
     parameters held, rises many times more) and holds a wrong offset to what the fitted tests
     know of it: with q = 1/2 d^2 H the fitted tests' and p the held test's own quadratic form
     (the rise of the plain prediction), the predictive loss rises by q p / (q + p), the
-    minimum over the offset of the two quadratics (measured: q 12.5, p 7.99, rise 4.873
-    against 4.874; base 120.5, the wrong node: plain 6 619, predictive 120.1)."""
+    minimum over the offset of the two quadratics (measured: q 4.5, p 3.34, rise 1.882
+    against 1.917; base 120.5, the wrong node: plain 6 619, predictive 120.1)."""
     from kneeid import thesis_circuit
     from kneeid.diagnose import _Fitter, _problem, _theta_at, posterior_precision
     from kneeid.fit import _sigmas
@@ -380,7 +380,7 @@ def test_heldout_prediction_refits_what_the_fitted_tests_leave_undetermined():
     assert plain > base + 100.0
     assert pred - base < 0.05 * (plain - base)
     vol = th.copy()
-    d = 5.0 / np.sqrt(H[k_vol, k_vol])        # 1/2 d^2 H = 12.5
+    d = 3.0 / np.sqrt(H[k_vol, k_vol])        # 1/2 d^2 H = 4.5
     vol[k_vol] += d
     q = 0.5 * d * d * H[k_vol, k_vol]
     rise = fh.heldout_loss(vol, prior=H) - base

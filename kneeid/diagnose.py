@@ -342,8 +342,8 @@ def posterior_precision(fitter: _Fitter, free, theta, states, phi: float, pin=()
     """What the fitted tests know of each parameter near a fit (``theta``, window ``states``
     of ``fitter`` with the candidates ``free`` trained): the precision (P x P, theta units)
     J^T J / phi of the data with the window states marginalised (the Schur complement of their
-    block, their prior included), at the point. Entries pinned in the fit, and the effect parameters ``pin``, get the
-    pin precision: the held-out prediction of :meth:`_Fitter.heldout_loss` holds them exactly,
+    block, their prior included), at the point. Entries pinned in the fit, and the effect
+    parameters ``pin``, get the pin precision: the held-out prediction of :meth:`_Fitter.heldout_loss` holds them exactly,
     and re-estimates the rest only as far as the fitted tests left them undetermined (an
     orifice level only held-out tests use, a table entry a few free-rod windows brush)."""
     lm = fitter.lm(tuple(free))
@@ -879,11 +879,12 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                "r": tr.residual_blocks(th, st, tuple(combo), over=ref) if finite else None,
                "r_held": (held_fitter.residual_blocks(thh, sh, tuple(combo), over=ref_h) if held and finite else None),
                "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile]}
-        nulls.append({"model": "nominal re-fitted from the " + "+".join(combo) + " fit", "loss": L_drop,
-                      "loss_held": Lh_drop,
-                      "r": tr.residual_blocks(th_null, st_null, (), over=ref) if finite_drop else None,
-                      "r_held": (held_fitter.residual_blocks(thh_drop, sh_drop, (), over=ref_h)
-                                 if held and finite_drop else None)})
+        if len(combo) == 1:  # the null model is chosen among these before any pair is fitted
+            nulls.append({"model": "nominal re-fitted from the " + "+".join(combo) + " fit", "loss": L_drop,
+                          "loss_held": Lh_drop,
+                          "r": tr.residual_blocks(th_null, st_null, (), over=ref) if finite_drop else None,
+                          "r_held": (held_fitter.residual_blocks(thh_drop, sh_drop, (), over=ref_h)
+                                     if held and finite_drop else None)})
         log(f"  {'+'.join(combo):40s} loss {L:.1f} (control {L_ctrl:.1f}, effect removed {L_drop:.1f}); "
             f"held out {Lh:.1f} ({L_held_ctrl:.1f}, {Lh_drop:.1f})")
         _release_compiled()

@@ -338,6 +338,36 @@ class _Fitter:
         return np.asarray(full[:P]), new_states, history, it, converged
 
 
+def _information(fitter: _Fitter, free, theta, states) -> SparseLM:
+    """The SparseLM of ``fitter`` (candidates ``free`` trained) with its per-test
+    information (:meth:`SparseLM.test_information`) taken at the point (``theta``, window
+    ``states``) itself, not at the fit's last linearisation (usually the step before): a rerun
+    that resumes the point from its checkpoint must give the same held-out losses."""
+    lm = fitter.lm(tuple(free))
+    full = np.asarray(fitter.full(theta, states, tuple(free)))
+    last = lm.last_tests
+    if last is None or len(last[0]) != len(full) or not np.array_equal(last[0], full):
+        lm.normal_equations(jnp.asarray(full), prior=False, per_test=True)
+    return lm
+
+
+def _pinned(fitter: _Fitter, lm: SparseLM, pin=()) -> np.ndarray:
+    """Entries held exactly: those pinned in the fit, and the effect parameters ``pin``."""
+    pinned = np.diag(lm.Q) >= 1e10
+    for n in pin:
+        pinned[fitter.prob.effect_slices[n]] = True
+    return pinned
+
+
+def _scatter(info: dict, P: int) -> tuple:
+    """The sum over tests of (H, g) of :meth:`SparseLM.test_information`, P x P and P."""
+    H, g = np.zeros((P, P)), np.zeros(P)
+    for ix, Hi, gi, _ in info.values():
+        H[np.ix_(ix, ix)] += Hi
+        g[ix] += gi
+    return H, g
+
+
 def posterior_precision(fitter: _Fitter, free, theta, states, phi: float, pin=()) -> np.ndarray:
     """What the fitted tests know of each parameter near a fit (``theta``, window ``states``
     of ``fitter`` with the candidates ``free`` trained): the precision (P x P, theta units)
@@ -346,25 +376,83 @@ def posterior_precision(fitter: _Fitter, free, theta, states, phi: float, pin=()
     parameters ``pin``, get the pin precision: the held-out prediction of :meth:`_Fitter.heldout_loss` holds them exactly,
     and re-estimates the rest only as far as the fitted tests left them undetermined (an
     orifice level only held-out tests use, a table entry a few free-rod windows brush)."""
-    lm = fitter.lm(tuple(free))
-    full = np.asarray(fitter.full(theta, states, tuple(free)))
-    P = len(fitter.prob.names)
-    last = lm.last_data
-    # At the point itself, not at the fit's last linearisation (usually the step before): a
-    # rerun that resumes the point from its checkpoint must give the same held-out losses.
-    if last is None or len(last[0]) != len(full) or not np.array_equal(last[0], full):
-        lm.normal_equations(jnp.asarray(full), prior=False)
-    A = lm.last_data[2]
-    All = A[P:, P:] + np.diag(lm.prior_w)
-    H = A[:P, :P] - A[:P, P:] @ np.linalg.solve(All, A[P:, :P]) if len(All) else A[:P, :P].copy()
+    lm = _information(fitter, free, theta, states)
+    H, _ = _scatter(lm.test_information(), len(fitter.prob.names))
     H = 0.5 * (H + H.T) / phi
-    pinned = np.diag(lm.Q) >= 1e10
-    for n in pin:
-        pinned[fitter.prob.effect_slices[n]] = True
+    pinned = _pinned(fitter, lm, pin)
     H[pinned, :] = 0.0
     H[:, pinned] = 0.0
     H[pinned, pinned] = _PIN
     return H
+
+
+def loo_losses(fitter: _Fitter, free, theta, states, over=None, pin=()) -> dict:
+    """Approximate leave-one-test-out prediction of each fitted test: {test: loss}, the loss
+    the test would have as a held-out test (:meth:`_Fitter.heldout_loss` with its prior) of
+    the model fitted to the other tests. From the Gauss-Newton expansion of each test's loss
+    at the fit (``theta``, ``states``; L_i, g_i, H_i of :meth:`SparseLM.test_information`,
+    its windows' states eliminated, so they are re-estimated on the test itself): the fit
+    without test i is theta + D, D = -(H - H_i)^-1 (g - g_i) (one Newton step, the
+    infinitesimal jackknife; Jaeckel 1972, Beirami et al. 2017); test i then re-estimates the
+    entries not pinned and not in the effects ``pin``, held to theta + D by H - H_i: with
+    u = r_i + J_i D, the loss is min_d 1/2 |u + J_i d|^2 + 1/2 d^T (H - H_i) d
+    = 1/2 |u|^2 - 1/2 b^T H^-1 b, b = g_i + H_i D, |u|^2 = 2 L_i + 2 g_i.D + D^T H_i D.
+    What only test i determines the others cannot predict: a ridge (1e-9 of the largest
+    curvature) keeps H - H_i invertible, and on the effect parameters a weak prior
+    (1e-6 of their curvature) at their null takes an effect no other test informs back to
+    it. Every test is predicted by every model alike, so a candidate's cross-validated gain
+    over the null model is the sum of these differences; losses over the windows ``over``
+    (inf where this model lost one of them)."""
+    lm = _information(fitter, free, theta, states)
+    if over is not None and any(np.any(o & ~a) for o, a in zip(over, lm.active)):
+        return {t: np.inf for t in {b.test_ids[w] for b in fitter.batches for w in range(len(b.test_ids))}}
+    info = lm.test_information(over)
+    P = len(fitter.prob.names)
+    H, g = _scatter(info, P)
+    F = ~_pinned(fitter, lm)
+    E = np.zeros(P, bool)
+    for n in pin:
+        E[fitter.prob.effect_slices[n]] = True
+    E &= F
+    dH = np.diag(H)
+    ridge = np.where(F, 1e-9 * max(dH[F].max(initial=0.0), 1e-300), 0.0)
+    ridge[E] = np.maximum(ridge[E], 1e-6 * dH[E])
+    pull = np.zeros(P)
+    if pin:
+        centre = _theta_at(fitter.prob, {n: LIBRARY[n].null for n in pin})
+        pull[E] = ridge[E] * (np.asarray(theta, float)[E] - centre[E])
+    f = np.flatnonzero(F)
+    nf = np.flatnonzero(F & ~E)
+    pos = -np.ones(P, int)
+    pos[f] = np.arange(len(f))
+    HF = H[np.ix_(f, f)] + np.diag(ridge[f])
+    M = HF[np.ix_(pos[nf], pos[nf])]
+    out = {}
+    for t, (ix, Hi, gi, Li) in info.items():
+        keep = F[ix]
+        j = pos[ix[keep]]
+        Hm = HF.copy()
+        Hm[np.ix_(j, j)] -= Hi[np.ix_(keep, keep)]
+        gm = g[f] + pull[f]
+        gm[j] -= gi[keep]
+        D = -_solve(Hm, gm)
+        Dt = D[j]
+        HD = Hi[np.ix_(keep, keep)] @ Dt
+        uu = 2.0 * Li + 2.0 * float(gi[keep] @ Dt) + float(Dt @ HD)
+        bF = np.zeros(len(f))
+        bF[j] = gi[keep] + HD
+        b = bF[pos[nf]]
+        out[t] = 0.5 * uu - 0.5 * float(b @ _solve(M, b))
+    return out
+
+
+def _solve(A, b):
+    """A^-1 b for a symmetric positive (semi-)definite A: Cholesky, least squares if singular."""
+    try:
+        c = np.linalg.cholesky(A)
+        return np.linalg.solve(c.T, np.linalg.solve(c, b))
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(A, b, rcond=1e-12)[0]
 
 
 def _cached(path: Path | None, key: np.ndarray, compute, log=print) -> list:
@@ -798,10 +886,13 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     ref = nom_train.windows()
     ref_h = nom_held.windows() if nom_held else None
     L_ctrl = nom_train.loss(th_c, st_c, over=ref)
+    # Every fitted test predicted by the model fitted to the others (loo_losses): with the
+    # held-out tests, a cross-validation over all tests.
+    D_ctrl = sum(loo_losses(nom_train, (), th_c, st_c, over=ref).values())
     control = nom_prob.param.unpack(jnp.asarray(th_c), nom_prob.base)
     fits = {}
     #: The nominal-model fits a candidate can be judged against (see below).
-    nulls = [{"model": "nominal control fit", "loss": L_ctrl, "loss_held": L_held_ctrl,
+    nulls = [{"model": "nominal control fit", "loss": L_ctrl, "loss_held": L_held_ctrl, "loss_loo": D_ctrl,
               "r": nom_train.residual_blocks(th_c, st_c, (), over=ref),
               "r_held": nom_held.residual_blocks(thh_ctrl, sh_ctrl, (), over=ref_h) if held else None}]
     chosen = [r["effect"] for r in ranking[:top]]
@@ -855,11 +946,13 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # candidate fit also moves the nuisance parameters (and runs more iterations than the
         # control fit); a gain that stays when the effect itself is removed is not the effect's.
         L_drop = tr.loss(th_null, st_null, (), over=ref)
+        D_drop = sum(loo_losses(tr, (), th_null, st_null, over=ref).values())
         Lh_drop, sh_drop, thh_drop = (held_fitter.heldout_fit(th_null, (), over=ref_h,
                                                               prior=posterior_precision(tr, (), th_null, st_null, phi))
                                       if held else (L_held_ctrl, {}, th_null))
+        D = sum(loo_losses(tr, combo, th, st, over=ref, pin=combo).values())
         k = int(sum(len(cp.effect_slices[n]) for n in combo))
-        finite = np.isfinite(L) and np.isfinite(Lh)
+        finite = np.isfinite(L) and np.isfinite(Lh) and np.isfinite(D)
         c_fit = cp.param.unpack(jnp.asarray(th), cp.base)
         # A magnitude below what the data resolve (e.g. a delay of a hundredth of a sample) is
         # not a finding, whatever it does to the loss.
@@ -871,9 +964,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 + "); rejected")
         # Residuals (for the correlation of each comparison), taken now: the compiled
         # functions are released after each fit.
-        finite_drop = np.isfinite(L_drop) and np.isfinite(Lh_drop)
+        finite_drop = np.isfinite(L_drop) and np.isfinite(Lh_drop) and np.isfinite(D_drop)
         res = {"failures": failures, "combo": list(combo), "theta": th, "states": st, "loss": L, "loss_held": Lh, "k": k,
-               "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
+               "loss_loo": D, "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
+               "loss_loo_effect_removed": D_drop,
                "critical": _chi2_quantile(1.0 - alpha, k), "problem": cp, "fitter": tr, "circuit": c_fit,
                "resolved": resolved, "finite": finite,
                "r": tr.residual_blocks(th, st, tuple(combo), over=ref) if finite else None,
@@ -881,12 +975,13 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile]}
         if len(combo) == 1:  # the null model is chosen among these before any pair is fitted
             nulls.append({"model": "nominal re-fitted from the " + "+".join(combo) + " fit", "loss": L_drop,
-                          "loss_held": Lh_drop,
+                          "loss_held": Lh_drop, "loss_loo": D_drop,
                           "r": tr.residual_blocks(th_null, st_null, (), over=ref) if finite_drop else None,
                           "r_held": (held_fitter.residual_blocks(thh_drop, sh_drop, (), over=ref_h)
                                      if held and finite_drop else None)})
         log(f"  {'+'.join(combo):40s} loss {L:.1f} (control {L_ctrl:.1f}, effect removed {L_drop:.1f}); "
-            f"held out {Lh:.1f} ({L_held_ctrl:.1f}, {Lh_drop:.1f})")
+            f"held out {Lh:.1f} ({L_held_ctrl:.1f}, {Lh_drop:.1f}); left out one by one {D:.1f} "
+            f"({D_ctrl:.1f}, {D_drop:.1f})")
         _release_compiled()
         return res
 
@@ -898,27 +993,33 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         lr_iid = 2.0 * (null["loss"] - L) / phi
         lr_h_iid = 2.0 * (null["loss_held"] - Lh) / phi_h
         lr, lr_h = lr_iid / max(tau, 1.0), lr_h_iid / max(tau_h, 1.0)
+        # Cross-validated: every fitted test predicted by the fit to the others (loo_losses),
+        # with the held-out tests predicted by the fit to all fitted ones.
+        lr_loo = 2.0 * (null["loss_loo"] - res["loss_loo"]) / phi / max(tau, 1.0)
+        lr_cv = lr_loo + (lr_h if held else 0.0)
         crit = res["critical"]
         res |= {"lr_train": lr, "lr_held": lr_h, "lr_train_independent": lr_iid, "lr_held_independent": lr_h_iid,
+                "lr_loo": lr_loo, "lr_cv": lr_cv,
                 "correlation_train": tau, "correlation_heldout": tau_h, "null_model": null["model"],
-                "null_loss": null["loss"], "null_loss_heldout": null["loss_held"],
-                # Akaike's criterion on the fitted tests plus the held-out tests' deviance
-                # (predicted, nothing to penalise): how accepted candidates that are not
-                # nested in each other are ranked.
-                "criterion": 2.0 * L / phi + 2.0 * res["k"] + (2.0 * Lh / phi_h if held else 0.0),
-                "accepted": bool(res["finite"] and lr >= crit and (lr_h >= crit if held else True)
+                "null_loss": null["loss"], "null_loss_heldout": null["loss_held"], "null_loss_loo": null["loss_loo"],
+                # The cross-validated deviance (every test predicted, nothing to penalise):
+                # how accepted candidates that are not nested in each other are ranked.
+                "criterion": 2.0 * res["loss_loo"] / phi + (2.0 * Lh / phi_h if held else 0.0),
+                "accepted": bool(res["finite"] and lr >= crit and lr_cv >= crit and (lr_h >= 0.0 if held else True)
                                  and res["resolved"])}
         log(f"  {'+'.join(combo):40s} against the {null['model']} (loss {null['loss']:.1f}, held out "
             f"{null['loss_held']:.1f}): correlation factor tau {tau:.2f} (fitted), {tau_h:.2f} (held out); "
             f"LR as if independent {lr_iid:.1f}, {lr_h_iid:.1f}")
-        log(f"  {'':40s} train LR {lr:10.1f}  held-out LR {lr_h:10.1f}  (chi2 crit {crit:.1f}, "
+        log(f"  {'':40s} train LR {lr:10.1f}  held-out LR {lr_h:10.1f}  cross-validated LR {lr_cv:10.1f} "
+            f"(left out one by one {lr_loo:.1f})  (chi2 crit {crit:.1f}, "
             f"k {res['k']}){'' if res['resolved'] else ', magnitude below resolution'} -> "
             f"{'accepted' if res['accepted'] else 'rejected'}")
         if out is not None:  # partial results of a long run are kept
-            done.append({k: res[k] for k in ("combo", "loss", "loss_held", "loss_effect_removed",
-                                              "loss_held_effect_removed", "k", "lr_train", "lr_held", "lr_train_independent",
+            done.append({k: res[k] for k in ("combo", "loss", "loss_held", "loss_loo", "loss_effect_removed",
+                                              "loss_held_effect_removed", "loss_loo_effect_removed", "k", "lr_train",
+                                              "lr_held", "lr_loo", "lr_cv", "lr_train_independent",
                                               "lr_held_independent", "correlation_train", "correlation_heldout", "critical",
-                                              "null_model", "null_loss", "null_loss_heldout", "criterion",
+                                              "null_model", "null_loss", "null_loss_heldout", "null_loss_loo", "criterion",
                                               "resolved", "accepted", "profile", "failures")} | {"parameters": {
                 e.name: e.values() for e in res["circuit"].effects if e.name in combo}})
             _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,
@@ -953,9 +1054,12 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 tau2_h = correlation_factor(fp["r_held"], single["r_held"])
         lr2 = 2.0 * (single["loss"] - fp["loss"]) / phi / max(tau2, 1.0)
         lr2_h = 2.0 * (single["loss_held"] - fp["loss_held"]) / phi_h / max(tau2_h, 1.0)
+        lr2_cv = 2.0 * (single["loss_loo"] - fp["loss_loo"]) / phi / max(tau2, 1.0) + (lr2_h if held else 0.0)
         log(f"  second effect given the first: correlation factor tau {tau2:.2f} (fitted), {tau2_h:.2f} (held out)")
-        log(f"  second effect given the first: train LR {lr2:.1f}, held-out LR {lr2_h:.1f} (crit {crit2:.1f})")
-        if lr2 >= crit2 and (lr2_h >= crit2 or not held) and fits[pair]["resolved"]:
+        log(f"  second effect given the first: train LR {lr2:.1f}, held-out LR {lr2_h:.1f}, cross-validated LR "
+            f"{lr2_cv:.1f} (crit {crit2:.1f})")
+        if (fp["finite"] and lr2 >= crit2 and lr2_cv >= crit2 and (lr2_h >= 0.0 or not held)
+                and fits[pair]["resolved"]):
             conclusion_effects = list(pair)
 
     # 5. report -----------------------------------------------------------------------
@@ -983,7 +1087,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                              "train_lr_independent": f["lr_train_independent"],
                              "heldout_lr_independent": f["lr_held_independent"], "null_model": f["null_model"],
                              "null_loss": f["null_loss"], "null_loss_heldout": f["null_loss_heldout"],
-                             "criterion": f["criterion"]}
+                             "criterion": f["criterion"], "cv_lr": f["lr_cv"], "loo_lr": f["lr_loo"],
+                             "null_loss_loo": f["null_loss_loo"]}
             sims_n = sims_after if (n,) == best_key and sims_after else _simulate_whole(c_n, rec, ids, log)
             entry["improvement"] = _improvement(rec, m_nom, metrics(rec, sims_n), held)
             entry["uncertainty"] = _effect_stderr(f["fitter"], f["problem"], f, n,
@@ -994,7 +1099,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         findings.append(entry)
     if not conclusion_effects:
         findings.append({"effect": "none", "accepted": True, "rank": len(findings) + 1,
-                         "evidence": "No candidate improved both the fitted and the held-out tests beyond what its "
+                         "evidence": "No candidate improved both the fitted tests and their cross-validated prediction beyond what its "
                                      f"extra parameters buy by chance (quasi-likelihood ratio tests at alpha = {alpha:g}).",
                          "parameters": {}})
     conclusion = "+".join(conclusion_effects) if conclusion_effects else "none"
@@ -1118,8 +1223,8 @@ def _evidence(name, entry, r, mismatch, f) -> str:
     if f is not None:
         imp = entry.get("improvement", {})
         s.append(f"Fitted with the nominal parameters re-estimated: the likelihood-ratio statistic is "
-                 f"{f['lr_train']:.1f} on the fitted tests and {f['lr_held']:.1f} on the held-out tests against a "
-                 f"critical {f['critical']:.1f}"
+                 f"{f['lr_train']:.1f} on the fitted tests, {f['lr_held']:.1f} on the held-out tests and "
+                 f"{f['lr_cv']:.1f} cross-validated over all tests against a critical {f['critical']:.1f}"
                  + ("" if f.get("resolved", True) else ", but its fitted magnitude is below what the data resolve")
                  + f", so the effect is {'accepted' if f['accepted'] else 'not supported'}.")
         if imp:

@@ -1053,6 +1053,10 @@ class SparseLM:
                        for b in batches]
         self.failures: list[dict] = []
         self.last_data = None
+        #: (theta, windows) of the last :meth:`normal_equations` with ``per_test``: each
+        #: window's data loss and Gauss-Newton information, its states eliminated
+        #: (:meth:`_test_blocks`; summed per test by :meth:`test_information`).
+        self.last_tests = None
 
     def set_start(self, theta) -> None:
         """Centre the correction and pin priors on ``theta`` (P entries)."""
@@ -1118,17 +1122,20 @@ class SparseLM:
             total += float(np.sum(_huber_rho(r[act], self.huber)))
         return total
 
-    def normal_equations(self, theta, prior: bool = True, residual_at=None):
+    def normal_equations(self, theta, prior: bool = True, residual_at=None, per_test: bool = False):
         """Loss, Gauss-Newton matrix J^T J and gradient J^T r at ``theta`` (with the priors,
         unless ``prior`` is False: then the data's alone, for standard errors). With
         ``residual_at``, r (and the loss) are taken there and J at ``theta``: a secant score
-        test (the diagnosis's ranking of candidate physics)."""
+        test (the diagnosis's ranking of candidate physics). With ``per_test``, also each
+        test's own information with its windows' states marginalised, kept in
+        :attr:`last_tests` (see :meth:`_test_blocks`)."""
         te = jnp.concatenate([theta, jnp.zeros(1)])
         te_r = None if residual_at is None else jnp.concatenate([residual_at, jnp.zeros(1)])
         P = self.P + self.L + 1
         jtj = np.zeros((P, P))
         jtr = np.zeros(P)
         total = 0.0
+        tests = []
         for k, ((jac, res, tg, mask, index, local), b) in enumerate(zip(self.fns, self.batches)):
             r, J, codes = jac(te, self.base, self.sig, b.inputs, tg, mask, index, local)
             if te_r is not None:
@@ -1141,14 +1148,23 @@ class SparseLM:
             act = self.active[k]
             r = np.where(act[:, None], np.nan_to_num(r), 0.0)
             J = np.where(act[:, None, None], np.nan_to_num(J), 0.0)
-            total += float(np.sum(_huber_rho(r, self.huber)))
+            # Per window: each test's loss in :attr:`last_tests` is the sensitivity solve's, the
+            # one whose gradient the fits make stationary (its error control takes other steps
+            # than the plain solve of :meth:`loss`: 0.15 % of the loss on the vessel tests).
+            rho = np.sum(_huber_rho(r, self.huber), axis=1)
+            total += float(rho.sum())
             if self.huber is not None:  # IRLS: J^T W J and J^T W r with the Huber weights
                 sw = np.sqrt(_huber_weight(r, self.huber))
                 r, J = sw * r, sw[:, :, None] * J
             blocks = np.einsum("wni,wnj->wij", J, J)
+            grads = np.einsum("wni,wn->wi", J, r)
             np.add.at(jtj, (idx[:, :, None], idx[:, None, :]), blocks)
-            np.add.at(jtr, idx, np.einsum("wni,wn->wi", J, r))
+            np.add.at(jtr, idx, grads)
+            if per_test:
+                self._test_blocks(tests, k, np.asarray(theta), idx, blocks, grads, rho)
         jtj, jtr = jtj[:-1, :-1], jtr[:-1]
+        if per_test:
+            self.last_tests = (np.asarray(theta).copy(), tests)
         if residual_at is None:
             #: The data's own (theta, loss, J^T J) at the last point linearised: the fit's
             #: standard errors come from it instead of one more Jacobian evaluation after the
@@ -1162,6 +1178,48 @@ class SparseLM:
             jtj[:self.P, :self.P] += self.Q
             jtr[:self.P] += self.Q @ (np.asarray(theta)[:self.P] - self.theta0[:self.P]) + self._g_table
         return total, jtj, jtr
+
+    def test_information(self, over=None) -> dict:
+        """Each test's (globals, H, g, loss) at the point of :attr:`last_tests`: its data loss
+        and Gauss-Newton information J^T W J, J^T W r over the globals its windows touch (the
+        windows' states eliminated), summed over its windows in ``over`` (a mask per batch;
+        default: all active)."""
+        tests = {}
+        for k, w, t, cols, H, g, rho in self.last_tests[1]:
+            if over is None or over[k][w]:
+                tests.setdefault(t, []).append((cols, H, g, rho))
+        out = {}
+        for t, blocks in tests.items():
+            ix = np.unique(np.concatenate([c for c, _, _, _ in blocks]))
+            H, g = np.zeros((len(ix), len(ix))), np.zeros(len(ix))
+            for c, Hw, gw, _ in blocks:
+                j = np.searchsorted(ix, c)
+                np.add.at(H, (j[:, None], j[None, :]), Hw)
+                np.add.at(g, j, gw)
+            out[t] = (ix, H, g, float(sum(b[3] for b in blocks)))
+        return out
+
+    def _test_blocks(self, tests, k, theta, idx, blocks, grads, rho):
+        """Append each active window of batch ``k`` to ``tests`` as (batch, window, test,
+        globals, H, g, loss): the window's J^T W J and J^T W r over the globals it touches
+        with its own states eliminated (the Schur complement of their block, prior included;
+        windows share no state, so the sum over a test's windows is that test's information,
+        and over all windows the fit's), and its data loss."""
+        b = self.batches[k]
+        for w in np.flatnonzero(self.active[k]):
+            cols = idx[w]
+            g, loc = cols < self.P, (cols >= self.P) & (cols < self.P + self.L)
+            H, gr = blocks[w], grads[w]
+            Hgg, gg = H[np.ix_(g, g)], gr[g]
+            if loc.any():
+                li = cols[loc] - self.P
+                Hll = H[np.ix_(loc, loc)] + np.diag(self.prior_w[li])
+                gl = gr[loc] + self.prior_w[li] * theta[cols[loc]]
+                Hgl = H[np.ix_(g, loc)]
+                X = np.linalg.solve(Hll, np.column_stack([Hgl.T, gl]))
+                Hgg = Hgg - Hgl @ X[:, :-1]
+                gg = gg - Hgl @ X[:, -1]
+            tests.append((k, int(w), b.test_ids[w], cols[g], Hgg, gg, float(rho[w])))
 
     def run(self, theta, max_steps, log, checkpoint=None, names=None, history=None, start_it=0, lam=1e-3,
             ftol=1e-4, xtol=1e-6, gtol=1e-8, max_tries=12):

@@ -389,6 +389,42 @@ def test_heldout_prediction_refits_what_the_fitted_tests_leave_undetermined():
     assert rise == pytest.approx(q * p / (q + p), rel=0.05)
 
 
+def test_leave_one_test_out_prediction_matches_the_refit_without_the_test():
+    """The approximate leave-one-test-out loss of a fitted test (one Newton step from the fit
+    to all tests with the test's own information removed, then the test's predictive fit) is
+    the loss of the exact procedure: re-fit the other tests, predict the test with their
+    posterior as prior (:meth:`_Fitter.heldout_loss`). Four vessel tests (A charging at 6.8 to
+    7.4 V); the 7.2 V test is the only one that visits its table node, which it then
+    re-estimates itself. The two losses come from different solves (the sensitivity solve's
+    and the plain one, in other batches of windows: their error control takes other steps,
+    0.2 to 0.45 per test here), so they agree to that; the prediction with the parameters
+    held at the others' fit is off by 2 to 3. Measured: approximate - exact 0.17, 0.04, 0.08,
+    0.03 for the four tests; approximate - own fitted loss 0.5 to 1.6."""
+    from kneeid import thesis_circuit
+    from kneeid.diagnose import _Fitter, _problem, _theta_at, loo_losses, posterior_precision
+    from kneeid.fit import _sigmas
+    from kneeid.protocols import orifice_protocols
+    from kneeid.rig import VirtualRig
+
+    ids = ["orifice_A_charge_6p8", "orifice_A_charge_7p0", "orifice_A_charge_7p2", "orifice_A_charge_7p4"]
+    rec = VirtualRig(seed=11).record([p for p in orifice_protocols() if p.test_id in ids], output_rate_hz=200.0)
+    prob = _problem(thesis_circuit(), [])
+    sig = _sigmas(rec, ids)
+    tr = _Fitter(prob, rec, ids, sig, 1.0)
+    th, st, _, _, _ = tr.run(_theta_at(prob, {}), {}, (), 10, lambda s: None)
+    loo = loo_losses(tr, (), th, st)
+    own = {t: v[3] for t, v in tr.lm(()).test_information().items()}
+    assert sum(own.values()) == pytest.approx(tr.loss(th, st), rel=5e-3)
+    for i in ("orifice_A_charge_7p2", "orifice_A_charge_7p4"):
+        others = _Fitter(prob, rec, [t for t in ids if t != i], sig, 1.0)
+        tho, sto, _, _, _ = others.run(th, st, (), 10, lambda s: None)
+        fh = _Fitter(prob, rec, [i], sig, 1.0, pin_globals=True)
+        exact = fh.heldout_loss(tho, prior=posterior_precision(others, (), tho, sto, 1.0), steps=10)
+        assert loo[i] - own[i] > 0.3
+        assert loo[i] == pytest.approx(exact, abs=0.35)
+        assert fh.heldout_loss(tho) - exact > 1.0
+
+
 def test_long_steps_are_kept_and_resumed_only_from_the_same_start(tmp_path):
     """A rerun into the same folder loads a step's points instead of recomputing them when it
     starts from the same point with the same settings, and recomputes (and overwrites) when

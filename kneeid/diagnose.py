@@ -888,11 +888,12 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     L_ctrl = nom_train.loss(th_c, st_c, over=ref)
     # Every fitted test predicted by the model fitted to the others (loo_losses): with the
     # held-out tests, a cross-validation over all tests.
-    D_ctrl = sum(loo_losses(nom_train, (), th_c, st_c, over=ref).values())
+    loo_ctrl = loo_losses(nom_train, (), th_c, st_c, over=ref)
+    D_ctrl = sum(loo_ctrl.values())
     control = nom_prob.param.unpack(jnp.asarray(th_c), nom_prob.base)
     fits = {}
     #: The nominal-model fits a candidate can be judged against (see below).
-    nulls = [{"model": "nominal control fit", "loss": L_ctrl, "loss_held": L_held_ctrl, "loss_loo": D_ctrl,
+    nulls = [{"model": "nominal control fit", "loss": L_ctrl, "loss_held": L_held_ctrl, "loss_loo": D_ctrl, "loo": loo_ctrl,
               "r": nom_train.residual_blocks(th_c, st_c, (), over=ref),
               "r_held": nom_held.residual_blocks(thh_ctrl, sh_ctrl, (), over=ref_h) if held else None}]
     chosen = [r["effect"] for r in ranking[:top]]
@@ -946,11 +947,13 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # candidate fit also moves the nuisance parameters (and runs more iterations than the
         # control fit); a gain that stays when the effect itself is removed is not the effect's.
         L_drop = tr.loss(th_null, st_null, (), over=ref)
-        D_drop = sum(loo_losses(tr, (), th_null, st_null, over=ref).values())
+        loo_drop = loo_losses(tr, (), th_null, st_null, over=ref)
+        D_drop = sum(loo_drop.values())
         Lh_drop, sh_drop, thh_drop = (held_fitter.heldout_fit(th_null, (), over=ref_h,
                                                               prior=posterior_precision(tr, (), th_null, st_null, phi))
                                       if held else (L_held_ctrl, {}, th_null))
-        D = sum(loo_losses(tr, combo, th, st, over=ref, pin=combo).values())
+        loo = loo_losses(tr, combo, th, st, over=ref, pin=combo)
+        D = sum(loo.values())
         k = int(sum(len(cp.effect_slices[n]) for n in combo))
         finite = np.isfinite(L) and np.isfinite(Lh) and np.isfinite(D)
         c_fit = cp.param.unpack(jnp.asarray(th), cp.base)
@@ -966,7 +969,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # functions are released after each fit.
         finite_drop = np.isfinite(L_drop) and np.isfinite(Lh_drop) and np.isfinite(D_drop)
         res = {"failures": failures, "combo": list(combo), "theta": th, "states": st, "loss": L, "loss_held": Lh, "k": k,
-               "loss_loo": D, "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
+               "loss_loo": D, "loo": loo, "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
                "loss_loo_effect_removed": D_drop,
                "critical": _chi2_quantile(1.0 - alpha, k), "problem": cp, "fitter": tr, "circuit": c_fit,
                "resolved": resolved, "finite": finite,
@@ -975,7 +978,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile]}
         if len(combo) == 1:  # the null model is chosen among these before any pair is fitted
             nulls.append({"model": "nominal re-fitted from the " + "+".join(combo) + " fit", "loss": L_drop,
-                          "loss_held": Lh_drop, "loss_loo": D_drop,
+                          "loss_held": Lh_drop, "loss_loo": D_drop, "loo": loo_drop,
                           "r": tr.residual_blocks(th_null, st_null, (), over=ref) if finite_drop else None,
                           "r_held": (held_fitter.residual_blocks(thh_drop, sh_drop, (), over=ref_h)
                                      if held and finite_drop else None)})
@@ -996,10 +999,14 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # Cross-validated: every fitted test predicted by the fit to the others (loo_losses),
         # with the held-out tests predicted by the fit to all fitted ones.
         lr_loo = 2.0 * (null["loss_loo"] - res["loss_loo"]) / phi / max(tau, 1.0)
+        # Where the cross-validated gain comes from: each fitted test's share of lr_loo.
+        share = {t: 2.0 * (null["loo"][t] - v) / phi / max(tau, 1.0) for t, v in res["loo"].items() if t in null["loo"]}
+        by_test = dict(sorted(share.items(), key=lambda kv: -kv[1])[:5]) if np.isfinite(lr_loo) else {}
         lr_cv = lr_loo + (lr_h if held else 0.0)
         crit = res["critical"]
         res |= {"lr_train": lr, "lr_held": lr_h, "lr_train_independent": lr_iid, "lr_held_independent": lr_h_iid,
-                "lr_loo": lr_loo, "lr_cv": lr_cv,
+                "lr_loo": lr_loo, "lr_cv": lr_cv, "loo_lr_by_test": by_test,
+                "tests_improved": [int(sum(v > 0 for v in share.values())), len(share)],
                 "correlation_train": tau, "correlation_heldout": tau_h, "null_model": null["model"],
                 "null_loss": null["loss"], "null_loss_heldout": null["loss_held"], "null_loss_loo": null["loss_loo"],
                 # The cross-validated deviance (every test predicted, nothing to penalise):
@@ -1020,6 +1027,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                               "lr_held", "lr_loo", "lr_cv", "lr_train_independent",
                                               "lr_held_independent", "correlation_train", "correlation_heldout", "critical",
                                               "null_model", "null_loss", "null_loss_heldout", "null_loss_loo", "criterion",
+                                              "loo_lr_by_test", "tests_improved",
                                               "resolved", "accepted", "profile", "failures")} | {"parameters": {
                 e.name: e.values() for e in res["circuit"].effects if e.name in combo}})
             _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,
@@ -1088,7 +1096,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                              "heldout_lr_independent": f["lr_held_independent"], "null_model": f["null_model"],
                              "null_loss": f["null_loss"], "null_loss_heldout": f["null_loss_heldout"],
                              "criterion": f["criterion"], "cv_lr": f["lr_cv"], "loo_lr": f["lr_loo"],
-                             "null_loss_loo": f["null_loss_loo"]}
+                             "null_loss_loo": f["null_loss_loo"], "loo_lr_by_test": f["loo_lr_by_test"],
+                             "tests_improved": f["tests_improved"]}
             sims_n = sims_after if (n,) == best_key and sims_after else _simulate_whole(c_n, rec, ids, log)
             entry["improvement"] = _improvement(rec, m_nom, metrics(rec, sims_n), held)
             entry["uncertainty"] = _effect_stderr(f["fitter"], f["problem"], f, n,
@@ -1227,6 +1236,10 @@ def _evidence(name, entry, r, mismatch, f) -> str:
                  f"{f['lr_cv']:.1f} cross-validated over all tests against a critical {f['critical']:.1f}"
                  + ("" if f.get("resolved", True) else ", but its fitted magnitude is below what the data resolve")
                  + f", so the effect is {'accepted' if f['accepted'] else 'not supported'}.")
+        if f.get("loo_lr_by_test"):
+            best = ", ".join(f"{t} ({v:.1f})" for t, v in list(f["loo_lr_by_test"].items())[:3])
+            s.append(f"Left out one at a time, {f['tests_improved'][0]} of the {f['tests_improved'][1]} fitted "
+                     f"tests are predicted better with it; most by {best}.")
         if imp:
             unit = SIGNAL_UNITS.get(imp["signal"], "")
             s.append(f"{imp['signal']} MAE {imp['mae_before']:.4g} -> {imp['mae_after']:.4g} {unit} on the fitted "

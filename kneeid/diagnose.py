@@ -402,7 +402,11 @@ def loo_losses(fitter: _Fitter, free, theta, states, over=None, pin=()) -> dict:
     (1e-6 of their curvature) at their null takes an effect no other test informs back to
     it. Every test is predicted by every model alike, so a candidate's cross-validated gain
     over the null model is the sum of these differences; losses over the windows ``over``
-    (inf where this model lost one of them)."""
+    (inf where this model lost one of them). A test that alone carries 90 % or more of the
+    effects' information (mean over their entries) gets nan: the others cannot predict the
+    effect there, and its comparison is left to the held-out tests (measured on a null
+    scenario with one fitted free-rod test: presliding, which acts on it alone, predicted
+    from the others at 5 063 against the control's 2 721)."""
     lm = _information(fitter, free, theta, states)
     if over is not None and any(np.any(o & ~a) for o, a in zip(over, lm.active)):
         return {t: np.inf for t in {b.test_ids[w] for b in fitter.batches for w in range(len(b.test_ids))}}
@@ -443,7 +447,17 @@ def loo_losses(fitter: _Fitter, free, theta, states, over=None, pin=()) -> dict:
         bF[j] = gi[keep] + HD
         b = bF[pos[nf]]
         out[t] = 0.5 * uu - 0.5 * float(b @ _solve(M, b))
+        e = E[ix]
+        if e.any() and np.mean(np.diag(Hi)[e] / np.maximum(dH[ix[e]], 1e-300)) >= 0.9:
+            out[t] = np.nan
     return out
+
+
+def _loo_against(alt: dict, null: dict) -> float:
+    """Sum of ``alt``'s leave-one-test-out losses (:func:`loo_losses`), with ``null``'s in
+    place of the tests where ``alt``'s effects cannot be predicted from the others (nan): no
+    credit and no charge there."""
+    return float(sum(null[t] if np.isnan(v) and t in null else v for t, v in alt.items()))
 
 
 def _solve(A, b):
@@ -953,7 +967,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                                               prior=posterior_precision(tr, (), th_null, st_null, phi))
                                       if held else (L_held_ctrl, {}, th_null))
         loo = loo_losses(tr, combo, th, st, over=ref, pin=combo)
-        D = sum(loo.values())
+        D = float(np.nansum(list(loo.values())))
         k = int(sum(len(cp.effect_slices[n]) for n in combo))
         finite = np.isfinite(L) and np.isfinite(Lh) and np.isfinite(D)
         c_fit = cp.param.unpack(jnp.asarray(th), cp.base)
@@ -998,9 +1012,11 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         lr, lr_h = lr_iid / max(tau, 1.0), lr_h_iid / max(tau_h, 1.0)
         # Cross-validated: every fitted test predicted by the fit to the others (loo_losses),
         # with the held-out tests predicted by the fit to all fitted ones.
-        lr_loo = 2.0 * (null["loss_loo"] - res["loss_loo"]) / phi / max(tau, 1.0)
+        D = _loo_against(res["loo"], null["loo"])
+        lr_loo = 2.0 * (null["loss_loo"] - D) / phi / max(tau, 1.0)
         # Where the cross-validated gain comes from: each fitted test's share of lr_loo.
-        share = {t: 2.0 * (null["loo"][t] - v) / phi / max(tau, 1.0) for t, v in res["loo"].items() if t in null["loo"]}
+        share = {t: 2.0 * (null["loo"][t] - v) / phi / max(tau, 1.0) for t, v in res["loo"].items()
+                 if t in null["loo"] and not np.isnan(v)}
         by_test = dict(sorted(share.items(), key=lambda kv: -kv[1])[:5]) if np.isfinite(lr_loo) else {}
         lr_cv = lr_loo + (lr_h if held else 0.0)
         crit = res["critical"]
@@ -1011,7 +1027,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 "null_loss": null["loss"], "null_loss_heldout": null["loss_held"], "null_loss_loo": null["loss_loo"],
                 # The cross-validated deviance (every test predicted, nothing to penalise):
                 # how accepted candidates that are not nested in each other are ranked.
-                "criterion": 2.0 * res["loss_loo"] / phi + (2.0 * Lh / phi_h if held else 0.0),
+                "criterion": 2.0 * D / phi + (2.0 * Lh / phi_h if held else 0.0),
                 "accepted": bool(res["finite"] and lr >= crit and lr_cv >= crit and (lr_h >= 0.0 if held else True)
                                  and res["resolved"])}
         log(f"  {'+'.join(combo):40s} against the {null['model']} (loss {null['loss']:.1f}, held out "
@@ -1062,7 +1078,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 tau2_h = correlation_factor(fp["r_held"], single["r_held"])
         lr2 = 2.0 * (single["loss"] - fp["loss"]) / phi / max(tau2, 1.0)
         lr2_h = 2.0 * (single["loss_held"] - fp["loss_held"]) / phi_h / max(tau2_h, 1.0)
-        lr2_cv = 2.0 * (single["loss_loo"] - fp["loss_loo"]) / phi / max(tau2, 1.0) + (lr2_h if held else 0.0)
+        lr2_cv = (2.0 * (_loo_against(single["loo"], null["loo"]) - _loo_against(fp["loo"], single["loo"])) / phi
+                  / max(tau2, 1.0) + (lr2_h if held else 0.0))
         log(f"  second effect given the first: correlation factor tau {tau2:.2f} (fitted), {tau2_h:.2f} (held out)")
         log(f"  second effect given the first: train LR {lr2:.1f}, held-out LR {lr2_h:.1f}, cross-validated LR "
             f"{lr2_cv:.1f} (crit {crit2:.1f})")

@@ -494,6 +494,24 @@ def _cached(path: Path | None, key: np.ndarray, compute, log=print) -> list:
     return points
 
 
+def _cached_ranking(path: Path | None, key: np.ndarray, candidates, compute, log=print) -> list:
+    """The candidate ranking (:func:`score_candidates`), kept in ``path`` (``ranking.json``)
+    with the point it was scored at and the candidates, so that a rerun into the same folder
+    from the same nominal fit skips the score pass; otherwise ``compute()``, written atomically."""
+    key = [float(v) for v in np.asarray(key, float)]
+    if path is not None and path.exists():
+        doc = json.loads(path.read_text())
+        if doc.get("start") == key and doc.get("candidates") == list(candidates):
+            # JSON keeps non-finite numbers as null; every field here is numeric, bool or str.
+            nan = lambda v: [nan(x) for x in v] if isinstance(v, list) else (float("nan") if v is None else v)
+            log(f"  resumed the ranking from {path}")
+            return [{k: nan(v) for k, v in r.items()} for r in doc["ranking"]]
+    ranking = compute()
+    if path is not None:
+        _write_json(path, {"ranking": ranking, "candidates": list(candidates), "start": key})
+    return ranking
+
+
 def _transfer(theta_src, names_src, names_dst, theta_dst) -> np.ndarray:
     """``theta_dst`` with every entry whose name it shares with ``names_src`` taken from
     ``theta_src``."""
@@ -878,9 +896,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
 
     # 3. ranking ----------------------------------------------------------------------
     log("step 3: ranking candidate physics by their Gauss-Newton score")
-    ranking = score_candidates(prob, fit_train, theta_nom, states, candidates, log=log)
-    if out is not None:
-        _write_json(out / "ranking.json", {"ranking": [{k: v for k, v in r.items() if k != "estimate"} for r in ranking]})
+    ranking = _cached_ranking(out / "ranking.json" if out is not None else None,
+                              np.concatenate([np.asarray(theta_nom, float), np.asarray(list(states.values()), float)]),
+                              candidates, lambda: score_candidates(prob, fit_train, theta_nom, states, candidates, log=log),
+                              log)
     _release_compiled()
     for r in ranking:
         log(f"  {r['rank']:2d}. {r['effect']:30s} score {r['score']:12.1f}  z {r['z']:10.1f}  (df {r['df']})")

@@ -447,3 +447,27 @@ def test_long_steps_are_kept_and_resumed_only_from_the_same_start(tmp_path):
     assert calls == [1.0, 3.0] and other[0][0][0] == 3.0
     assert _cached(path, np.array([1.0, 4.0, 0.0]), lambda: compute(7.0), lambda s: None)[0][0][0] == 7.0
     assert sorted(p.name for p in path.parent.iterdir()) == ["x.npz"]
+
+
+def test_the_ranking_is_resumed_only_from_the_same_nominal_fit_and_candidates(tmp_path):
+    """The score pass is kept in ranking.json: a rerun from the same point with the same
+    candidates loads it (a non-finite field comes back as nan, not None); another point or
+    another candidate list recomputes it."""
+    from kneeid.diagnose import _cached_ranking
+
+    calls = []
+
+    def compute(v):
+        calls.append(v)
+        return [{"effect": "presliding", "score": v, "z": float("nan"), "df": 2, "confounded": False,
+                 "estimate": [v, float("inf")], "rank": 1}]
+
+    path = tmp_path / "ranking.json"
+    first = _cached_ranking(path, np.array([1.0, 0.1 + 0.2]), ["presliding"], lambda: compute(3.5), lambda s: None)
+    again = _cached_ranking(path, np.array([1.0, 0.1 + 0.2]), ["presliding"], lambda: compute(9.0), lambda s: None)
+    assert calls == [3.5] and first[0]["score"] == again[0]["score"] == 3.5
+    assert np.isnan(again[0]["z"]) and np.isnan(again[0]["estimate"][1]) and again[0]["confounded"] is False
+    _cached_ranking(path, np.array([1.0, 0.3]), ["presliding"], lambda: compute(4.0), lambda s: None)
+    _cached_ranking(path, np.array([1.0, 0.3]), ["presliding", "heat_transfer"], lambda: compute(5.0), lambda s: None)
+    assert calls == [3.5, 4.0, 5.0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ranking.json"]

@@ -70,10 +70,14 @@ class TestInputs(eqx.Module):
     rod_area: Array
     driven_mass: Array
 
+    def hold_index(self, t) -> Array:
+        """Index of the control period that holds the command at time ``t`` (after the delay)."""
+        k = jnp.searchsorted(self.t_hold, t - self.delay, side="right") - 1
+        return jnp.clip(k, 0, self.u_hold.shape[0] - 1)
+
     def command(self, t) -> Array:
         """Held command u(t - delay) in V."""
-        k = jnp.searchsorted(self.t_hold, t - self.delay, side="right") - 1
-        return self.u_hold[jnp.clip(k, 0, self.u_hold.shape[0] - 1)]
+        return self.u_hold[self.hold_index(t)]
 
     def supply(self, t) -> Array:
         return jnp.interp(t, self.t, self.p_supply)
@@ -199,8 +203,22 @@ class Circuit(eqx.Module):
         return jnp.concatenate([base] + [e.initial_state(configuration, ctx) for e in self.effects])
 
     def prepare(self, inputs: TestInputs) -> dict:
-        """What the effects compute once per simulation (``AbstractEffect.prepare``)."""
-        return {e.name: e.prepare(inputs) for e in self.effects}
+        """What is computed once per simulation: the effects' ``AbstractEffect.prepare`` and,
+        where no effect changes the command the valve sees, the valve's table parameters at
+        every held command (``"_valve"``, :meth:`Valve.path_parameters`): the command is
+        constant over a control period, so the tables need not be read at every evaluation of
+        the rates."""
+        from .effects import AbstractEffect
+
+        aux = {e.name: e.prepare(inputs) for e in self.effects}
+        if all(type(e).command is AbstractEffect.command for e in self.effects):
+            aux["_valve"] = self.valve.path_parameters(inputs.u_hold)
+        return aux
+
+    @staticmethod
+    def _valve_parameters(aux, inputs: TestInputs, t):
+        """The valve's table parameters at time ``t`` from :meth:`prepare`, or None."""
+        return aux["_valve"][inputs.hold_index(t)] if aux is not None and "_valve" in aux else None
 
     def friction_force(self, v, z, x, p_a, p_b, z_effects=(), effects=None) -> Array:
         """Friction force (N) of Eq 4.8 with the friction hooks of ``effects`` (default: those
@@ -228,9 +246,10 @@ class Circuit(eqx.Module):
             return self._rates_with_effects(configuration, t, state, inputs, aux)
         u = inputs.command(t)
         p_s = inputs.supply(t)
+        vp = self._valve_parameters(aux, inputs, t)
         if configuration == "vessel":
             p = state[0]
-            m_in, m_ex = self.valve.channel_flows(inputs.channel, u, p_s, p)
+            m_in, m_ex = self.valve.channel_flows(inputs.channel, u, p_s, p, params=vp)
             vol = inputs.volume + self.vessel.dead_volume + inputs.tube_volume
             return chamber_pressure_rate(self.heat, p, vol, 0.0, jnp.stack([m_in, -m_ex]))[None]
         p_a, p_b = state[0], state[1]
@@ -241,8 +260,8 @@ class Circuit(eqx.Module):
         v_a, v_b, dv_a, dv_b = self.cylinder.volumes(x, v)
         v_a = v_a + inputs.tube_volume
         v_b = v_b + inputs.tube_volume
-        ma_in, ma_ex = self.valve.channel_flows(0, u, p_s, p_a)
-        mb_in, mb_ex = self.valve.channel_flows(1, u, p_s, p_b)
+        ma_in, ma_ex = self.valve.channel_flows(0, u, p_s, p_a, params=vp)
+        mb_in, mb_ex = self.valve.channel_flows(1, u, p_s, p_b, params=vp)
         dp_a = chamber_pressure_rate(self.heat, p_a, v_a, dv_a, jnp.stack([ma_in, -ma_ex]))
         dp_b = chamber_pressure_rate(self.heat, p_b, v_b, dv_b, jnp.stack([mb_in, -mb_ex]))
         if configuration == "cylinder_fixed":
@@ -292,13 +311,14 @@ class Circuit(eqx.Module):
         for e, z in pairs:
             u = e.command(u, z, ctx)
         ctx["u"] = u
-        flows = {ld: self.valve.channel_flows(channels[ld], u, p_s, ctx[f"p_{ld}"]) for ld in loads}
+        vp = self._valve_parameters(aux, inputs, t)  # present only if no effect changed u
+        flows = {ld: self.valve.channel_flows(channels[ld], u, p_s, ctx[f"p_{ld}"], params=vp) for ld in loads}
         if any(type(e).inlet_pressure is not AbstractEffect.inlet_pressure for e in effects):
             ctx["m_demand"] = sum(flows[ld][0] for ld in loads)
             p_in = p_s
             for e in effects:
                 p_in = e.inlet_pressure(p_in, ctx)
-            flows = {ld: self.valve.channel_flows(channels[ld], u, p_in, ctx[f"p_{ld}"]) for ld in loads}
+            flows = {ld: self.valve.channel_flows(channels[ld], u, p_in, ctx[f"p_{ld}"], params=vp) for ld in loads}
         else:
             p_in = p_s
         ctx["p_in"] = p_in
@@ -308,7 +328,7 @@ class Circuit(eqx.Module):
                 m_net = flows[ld][0] - flows[ld][1]
                 for e in effects:
                     p_port = e.port_pressure(ld, p_port, m_net, ctx)
-                flows[ld] = self.valve.channel_flows(channels[ld], u, p_in, p_port)
+                flows[ld] = self.valve.channel_flows(channels[ld], u, p_in, p_port, params=vp)
         extra = {ld: [] for ld in loads}
         for e in effects:
             for ld, m in e.extra_flows(ctx).items():

@@ -986,7 +986,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                                               prior=posterior_precision(tr, (), th_null, st_null, phi))
                                       if held else (L_held_ctrl, {}, th_null))
         loo = loo_losses(tr, combo, th, st, over=ref, pin=combo)
-        D = float(np.nansum(list(loo.values())))
+        # A test that alone informs the effect (nan) counts with the control's loss here; the
+        # comparison with the null model (judge) substitutes the null's.
+        left = sorted(t for t, v in loo.items() if np.isnan(v))
+        D = _loo_against(loo, loo_ctrl)
         k = int(sum(len(cp.effect_slices[n]) for n in combo))
         finite = np.isfinite(L) and np.isfinite(Lh) and np.isfinite(D)
         c_fit = cp.param.unpack(jnp.asarray(th), cp.base)
@@ -1002,7 +1005,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # functions are released after each fit.
         finite_drop = np.isfinite(L_drop) and np.isfinite(Lh_drop) and np.isfinite(D_drop)
         res = {"failures": failures, "combo": list(combo), "theta": th, "states": st, "loss": L, "loss_held": Lh, "k": k,
-               "loss_loo": D, "loo": loo, "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
+               "loss_loo": D, "loo": loo, "loo_left": left, "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
                "loss_loo_effect_removed": D_drop,
                "critical": _chi2_quantile(1.0 - alpha, k), "problem": cp, "fitter": tr, "circuit": c_fit,
                "resolved": resolved, "finite": finite,
@@ -1017,7 +1020,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                      if held and finite_drop else None)})
         log(f"  {'+'.join(combo):40s} loss {L:.1f} (control {L_ctrl:.1f}, effect removed {L_drop:.1f}); "
             f"held out {Lh:.1f} ({L_held_ctrl:.1f}, {Lh_drop:.1f}); left out one by one {D:.1f} "
-            f"({D_ctrl:.1f}, {D_drop:.1f})")
+            f"({D_ctrl:.1f}, {D_drop:.1f})" + (f"; {', '.join(left)} left to the held-out comparison" if left else ""))
         _release_compiled()
         return res
 
@@ -1039,7 +1042,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         by_test = dict(sorted(share.items(), key=lambda kv: -kv[1])[:5]) if np.isfinite(lr_loo) else {}
         lr_cv = lr_loo + (lr_h if held else 0.0)
         crit = res["critical"]
-        res |= {"lr_train": lr, "lr_held": lr_h, "lr_train_independent": lr_iid, "lr_held_independent": lr_h_iid,
+        res |= {"loss_loo": D, "lr_train": lr, "lr_held": lr_h, "lr_train_independent": lr_iid, "lr_held_independent": lr_h_iid,
                 "lr_loo": lr_loo, "lr_cv": lr_cv, "loo_lr_by_test": by_test,
                 "tests_improved": [int(sum(v > 0 for v in share.values())), len(share)],
                 "correlation_train": tau, "correlation_heldout": tau_h, "null_model": null["model"],
@@ -1062,7 +1065,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                               "lr_held", "lr_loo", "lr_cv", "lr_train_independent",
                                               "lr_held_independent", "correlation_train", "correlation_heldout", "critical",
                                               "null_model", "null_loss", "null_loss_heldout", "null_loss_loo", "criterion",
-                                              "loo_lr_by_test", "tests_improved",
+                                              "loo_lr_by_test", "tests_improved", "loo_left",
                                               "resolved", "accepted", "profile", "failures")} | {"parameters": {
                 e.name: e.values() for e in res["circuit"].effects if e.name in combo}})
             _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,
@@ -1133,7 +1136,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                              "null_loss": f["null_loss"], "null_loss_heldout": f["null_loss_heldout"],
                              "criterion": f["criterion"], "cv_lr": f["lr_cv"], "loo_lr": f["lr_loo"],
                              "null_loss_loo": f["null_loss_loo"], "loo_lr_by_test": f["loo_lr_by_test"],
-                             "tests_improved": f["tests_improved"]}
+                             "tests_improved": f["tests_improved"], "tests_left_to_heldout": f["loo_left"]}
             sims_n = sims_after if (n,) == best_key and sims_after else _simulate_whole(c_n, rec, ids, log)
             entry["improvement"] = _improvement(rec, m_nom, metrics(rec, sims_n), held)
             entry["uncertainty"] = _effect_stderr(f["fitter"], f["problem"], f, n,
@@ -1276,6 +1279,10 @@ def _evidence(name, entry, r, mismatch, f) -> str:
             best = ", ".join(f"{t} ({v:.1f})" for t, v in list(f["loo_lr_by_test"].items())[:3])
             s.append(f"Left out one at a time, {f['tests_improved'][0]} of the {f['tests_improved'][1]} fitted "
                      f"tests are predicted better with it; most by {best}.")
+        if f.get("loo_left"):
+            s.append(f"{', '.join(f['loo_left'])} alone carr{'ies' if len(f['loo_left']) == 1 else 'y'} its "
+                     "information among the fitted tests, so cannot be predicted from the others; left to the "
+                     "held-out tests.")
         if imp:
             unit = SIGNAL_UNITS.get(imp["signal"], "")
             s.append(f"{imp['signal']} MAE {imp['mae_before']:.4g} -> {imp['mae_after']:.4g} {unit} on the fitted "

@@ -309,8 +309,7 @@ class ValveSpoolDynamics(AbstractEffect):
 
     def command(self, u, z, ctx):
         inputs, s = ctx["inputs"], ctx["aux"][self.name]
-        k = jnp.clip(jnp.searchsorted(inputs.t_hold, ctx["t"] - inputs.delay, side="right") - 1,
-                     0, inputs.u_hold.shape[0] - 1)
+        k = inputs.hold_index(ctx["t"])
         dt = jnp.maximum(ctx["t"] - inputs.delay - inputs.t_hold[k], 0.0)
         return u + (s[k] - inputs.u_hold[k]) * jnp.exp(-dt / self._tau())
 

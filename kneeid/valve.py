@@ -13,6 +13,7 @@ import csv
 from pathlib import Path
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike
@@ -120,18 +121,31 @@ class Valve(eqx.Module):
         area, b, a, beta = params
         return orifice_mass_flow(self.flow, self.cd, area, p_up, p_down, b, a, beta)
 
+    def path_parameters(self, u: ArrayLike) -> Array:
+        """Table parameters (A_eff, b, a, beta) of the four paths (A inlet, A exhaust, B inlet,
+        B exhaust) at command ``u`` (V): shape (..., 4, 4) for ``u`` of shape (...)."""
+        u = jnp.asarray(u, dtype=float)
+        if u.ndim:
+            return jax.vmap(self.path_parameters)(u)
+        tabs = jnp.stack([jnp.stack([t.A_eff, t.b, t.a, t.beta]) for t in
+                          (self.A_inlet, self.A_exhaust, self.B_inlet, self.B_exhaust)])
+        return interp_c1(self._table_command(u), self.u_grid, tabs)  # (path, column)
+
     def channel_flows(self, channel: ArrayLike, u: ArrayLike, p_supply: ArrayLike,
-                      p_chamber: ArrayLike, p_atm: ArrayLike = P_ATM) -> tuple[Array, Array]:
+                      p_chamber: ArrayLike, p_atm: ArrayLike = P_ATM, params: Array | None = None
+                      ) -> tuple[Array, Array]:
         """(inlet flow supply -> chamber, exhaust flow chamber -> atmosphere), kg/s, signed, for
         channel 0 (A) or 1 (B). ``channel`` may be traced, so A and B tests batch together:
         then the four paths' tables are read at once and the channel's values selected before
-        the two flows are evaluated (the tables themselves stay unbatched under ``vmap``)."""
-        if isinstance(channel, (int, np.integer)):
+        the two flows are evaluated (the tables themselves stay unbatched under ``vmap``).
+        ``params``: :meth:`path_parameters` at ``u``, if already read (then ``u`` is unused)."""
+        if params is None and isinstance(channel, (int, np.integer)):
             inlet, exhaust = (self.A_inlet, self.A_exhaust) if channel == 0 else (self.B_inlet, self.B_exhaust)
             return self._flow(inlet, u, p_supply, p_chamber), self._flow(exhaust, u, p_chamber, p_atm)
-        tabs = jnp.stack([jnp.stack([t.A_eff, t.b, t.a, t.beta]) for t in
-                          (self.A_inlet, self.A_exhaust, self.B_inlet, self.B_exhaust)])
-        vals = interp_c1(self._table_command(u), self.u_grid, tabs)  # (path, column)
+        vals = self.path_parameters(u) if params is None else params
+        if isinstance(channel, (int, np.integer)):
+            return (self._orifice(vals[2 * channel], p_supply, p_chamber),
+                    self._orifice(vals[2 * channel + 1], p_chamber, p_atm))
         is_a = jnp.asarray(channel) == 0
         inlet = jnp.where(is_a, vals[0], vals[2])
         exhaust = jnp.where(is_a, vals[1], vals[3])

@@ -221,3 +221,27 @@ def test_driven_piston_with_a_very_stiff_dahl_element_still_solves(circuit):
     ref = np.asarray(eqx.tree_at(lambda c: c.friction, circuit, fr).simulate("cylinder_driven", inp).signals["F"])
     # phi F_c (w - sat) is at most 0.3 mN x 2 here: the element cannot move F by more.
     assert np.max(np.abs(F - ref)) < 1e-3
+
+
+@pytest.mark.parametrize("configuration", ["vessel", "cylinder_fixed", "cylinder_free"])
+def test_valve_tables_read_once_per_hold_give_the_same_rates(circuit, configuration):
+    """Circuit.prepare reads the valve tables at every held command; the rates from them equal
+    those that read the tables at each evaluation (also mid-period, at a hold edge and for a
+    channel-B vessel test), and an effect that changes the command turns the shortcut off."""
+    from kneeid.effects import make_effect
+
+    inp = square_inputs([7.3, 4.1, 5.02, 2.6], [0.25, 0.25, 0.25, 0.25], channel=1 if configuration == "vessel" else 0,
+                        volume=4e-4, initial=[4e5, 2e5, 0.01, 0.02])
+    aux = circuit.prepare(inp)
+    assert aux["_valve"].shape == (inp.u_hold.shape[0], 4, 4)
+    y = circuit.initial_state(configuration, inp)
+    for t in (0.0, 0.137, 0.25, 0.5 + 1e-9, 0.91):
+        np.testing.assert_allclose(circuit.rates(configuration, t, y, inp, aux), circuit.rates(configuration, t, y, inp),
+                                   rtol=1e-13, atol=1e-9)
+    shifted = eqx.tree_at(lambda c: c.effects, circuit, (make_effect("valve_null_offset", {"offset_V": 0.3}),))
+    assert "_valve" not in shifted.prepare(inp)
+    plain = eqx.tree_at(lambda c: c.effects, circuit, (make_effect("valve_leakage"),))
+    assert "_valve" in plain.prepare(inp)
+    y = plain.initial_state(configuration, inp)
+    np.testing.assert_allclose(plain.rates(configuration, 0.3, y, inp, plain.prepare(inp)),
+                               plain.rates(configuration, 0.3, y, inp, {}), rtol=1e-13, atol=1e-9)

@@ -302,7 +302,8 @@ def bench_rtf(n_batch=64):
         inp = make_inputs(t, command(p.signal, th), th, np.full(t.shape, 7e5), initial=p.initial, channel=0,
                           volume=4e-4)
         f = jax.jit(lambda i, conf=conf: truth.simulate(conf, i))
-        run = _timeit(lambda: jax.block_until_ready(f(inp).signals))
+        # Milliseconds per call here: the median of many calls, so that one slow call does not set it.
+        run = _timeit(lambda: jax.block_until_ready(f(inp).signals), repeats=25)
         # Throughput: N variants of the test (command amplitude x U(0.8, 1.2)) in one vmapped
         # call, simulated seconds per wall second.
         rng = np.random.default_rng(0)
@@ -319,7 +320,7 @@ def bench_rtf(n_batch=64):
     inp = make_inputs(t, np.array([5.0]), np.array([0.0]), np.full(t.shape, 7e5), x_drive=0.05 * np.sin(2 * np.pi * 0.5 * t),
                       p_A_drive=np.full(t.shape, 5e5), p_B_drive=np.full(t.shape, P_ATM), piston_area=4.9e-4)
     f = jax.jit(lambda i: truth.simulate("cylinder_driven", i))
-    run = _timeit(lambda: jax.block_until_ready(f(inp).signals))
+    run = _timeit(lambda: jax.block_until_ready(f(inp).signals), repeats=25)
     out["cylinder_driven"] = {"simulated_s": 10.0, "run_s": run, "real_time_factor": 10.0 / run, "target": ">= 1000"}
     return out
 

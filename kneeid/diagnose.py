@@ -368,17 +368,20 @@ def _scatter(info: dict, P: int) -> tuple:
     return H, g
 
 
-def posterior_precision(fitter: _Fitter, free, theta, states, phi: float, pin=()) -> np.ndarray:
+def posterior_precision(fitter: _Fitter, free, theta, states, pin=()) -> np.ndarray:
     """What the fitted tests know of each parameter near a fit (``theta``, window ``states``
     of ``fitter`` with the candidates ``free`` trained): the precision (P x P, theta units)
-    J^T J / phi of the data with the window states marginalised (the Schur complement of their
-    block, their prior included), at the point. Entries pinned in the fit, and the effect
+    J^T J of the data with the window states marginalised (the Schur complement of their
+    block, their prior included), at the point. It is in the units of the loss 1/2 sum r^2
+    it is added to, like the leave-one-out prediction's (:func:`loo_losses`): in the
+    quasi-likelihood both the held-out data term and this prior carry the same 1/phi, which
+    the likelihood-ratio tests apply to the sum. Entries pinned in the fit, and the effect
     parameters ``pin``, get the pin precision: the held-out prediction of :meth:`_Fitter.heldout_loss` holds them exactly,
     and re-estimates the rest only as far as the fitted tests left them undetermined (an
     orifice level only held-out tests use, a table entry a few free-rod windows brush)."""
     lm = _information(fitter, free, theta, states)
     H, _ = _scatter(lm.test_information(), len(fitter.prob.names))
-    H = 0.5 * (H + H.T) / phi
+    H = 0.5 * (H + H.T)
     pinned = _pinned(fitter, lm, pin)
     H[pinned, :] = 0.0
     H[:, pinned] = 0.0
@@ -878,7 +881,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     phi = max(2.0 * L_nom / max(n_train, 1), 1e-12)
     # Held-out predictions re-estimate what the fitted tests leave undetermined, held to the
     # fit by what they do determine (posterior_precision).
-    L_held_nom = (nom_held.heldout_loss(th_n, prior=posterior_precision(nom_train, (), th_n, states, phi))
+    L_held_nom = (nom_held.heldout_loss(th_n, prior=posterior_precision(nom_train, (), th_n, states))
                   if nom_held else 0.0)
     if nom_train.lm(()).failures:
         log(f"  nominal fit: {len(nom_train.lm(()).failures)} window(s) left out (solve failed); every model is "
@@ -913,7 +916,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                              np.concatenate([th_n, [candidate_steps]]),
                              lambda: [nom_train.run(th_n, states, (), candidate_steps, lambda s: log("    " + s))[:2]],
                              log)
-    L_held_ctrl, sh_ctrl, thh_ctrl = (nom_held.heldout_fit(th_c, prior=posterior_precision(nom_train, (), th_c, st_c, phi))
+    L_held_ctrl, sh_ctrl, thh_ctrl = (nom_held.heldout_fit(th_c, prior=posterior_precision(nom_train, (), th_c, st_c))
                                       if nom_held else (0.0, {}, th_c))
     # Every model's loss is taken over the windows the control fit kept.
     ref = nom_train.windows()
@@ -973,7 +976,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         L = tr.loss(th, st, tuple(combo), over=ref)
         held_fitter = _Fitter(cp, rec, held, sigmas, window, pin_globals=True) if held else None
         Lh, sh, thh = (held_fitter.heldout_fit(th, tuple(combo), over=ref_h,
-                                               prior=posterior_precision(tr, combo, th, st, phi, pin=combo))
+                                               prior=posterior_precision(tr, combo, th, st, pin=combo))
                        if held else (L_held_ctrl, {}, th))
         # The nominal model re-fitted from the candidate's fit, the effect set back to its null
         # and its projection onto the nuisance parameters taken over by them (null_refit): a
@@ -983,7 +986,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         loo_drop = loo_losses(tr, (), th_null, st_null, over=ref)
         D_drop = sum(loo_drop.values())
         Lh_drop, sh_drop, thh_drop = (held_fitter.heldout_fit(th_null, (), over=ref_h,
-                                                              prior=posterior_precision(tr, (), th_null, st_null, phi))
+                                                              prior=posterior_precision(tr, (), th_null, st_null))
                                       if held else (L_held_ctrl, {}, th_null))
         loo = loo_losses(tr, combo, th, st, over=ref, pin=combo)
         # A test that alone informs the effect (nan) counts with the control's loss here; the

@@ -1240,7 +1240,15 @@ class SparseLM:
                 break
             if not history:
                 history.append(f)
-                log(f"  iteration    0  loss {f:.6g}")
+                log(f"  iteration    0  loss {f:.6g}  (data {f - self._prior(theta):.6g})")
+            # f (and the step) are the sensitivity solve's, the trial losses fc the plain
+            # solve's. Their error controls take other steps, so the two differ, by 0.1 to 0.5
+            # per test on the vessel tests (up to 0.15 % of the loss), either way: the history
+            # (plain losses of the accepted points) can rise by that much near convergence.
+            # Comparing plain with plain in the gain ratio (tried: the four tests of
+            # test_leave_one_test_out_prediction_matches_the_refit_without_the_test) stopped at
+            # another point, where the leave-one-out expansion, which is in the sensitivity
+            # solve's loss, was off by 0.34 to 0.98 against 0.03 to 0.17 here.
             d = np.diag(A).copy()
             # Entries held by a pin prior do not set the damping floor of the others.
             held = np.zeros(len(d), bool)
@@ -1292,7 +1300,8 @@ class SparseLM:
                 finished = converged = bool(small_step or flat or stalls >= 3)
             if checkpoint is not None:  # one atomic write per iteration, with the stop decision in it
                 _save_checkpoint(checkpoint, theta, history, it, names, lam, finished, converged)
-            log(f"  iteration {it:4d}  loss {history[-1]:.6g}  lambda {lam:.2g}  ({time.time() - t0:.1f} s)")
+            log(f"  iteration {it:4d}  loss {history[-1]:.6g}  (data {history[-1] - self._prior(theta):.6g})"
+                f"  lambda {lam:.2g}  ({time.time() - t0:.1f} s)")
             if not accepted:
                 log("  no decrease found along the damped Gauss-Newton directions; stopping")
             if finished:

@@ -367,7 +367,7 @@ def test_heldout_prediction_refits_what_the_fitted_tests_leave_undetermined():
     sig = _sigmas(rec, ids)
     tr = _Fitter(prob, rec, train, sig, 1.0)
     th, st, _, _, _ = tr.run(_theta_at(prob, {}), {}, (), 3, lambda s: None)
-    H = posterior_precision(tr, (), th, st, 1.0)
+    H = posterior_precision(tr, (), th, st)
     k_node = prob.names.index("valve.A_inlet.A_eff[36]")
     k_vol = prob.names.index("effects.sensor_offsets.o_p_vessel")
     assert H[k_node, k_node] == 0.0
@@ -419,7 +419,7 @@ def test_leave_one_test_out_prediction_matches_the_refit_without_the_test():
         others = _Fitter(prob, rec, [t for t in ids if t != i], sig, 1.0)
         tho, sto, _, _, _ = others.run(th, st, (), 10, lambda s: None)
         fh = _Fitter(prob, rec, [i], sig, 1.0, pin_globals=True)
-        exact = fh.heldout_loss(tho, prior=posterior_precision(others, (), tho, sto, 1.0), steps=10)
+        exact = fh.heldout_loss(tho, prior=posterior_precision(others, (), tho, sto), steps=10)
         assert loo[i] - own[i] > 0.3
         assert loo[i] == pytest.approx(exact, abs=0.35)
         assert fh.heldout_loss(tho) - exact > 1.0

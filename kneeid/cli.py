@@ -201,6 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", required=True)
     d.add_argument("--candidates", nargs="*", default=None, help="effects to consider (default: all that apply)")
     d.add_argument("--top", type=int, default=3, help="candidates fitted after the ranking")
+    d.add_argument("--rivals", type=int, default=1,
+                   help="further candidates fitted among those acting in a regime of the best-ranked one")
     d.add_argument("--alpha", type=float, default=1e-3, help="level of the acceptance tests")
     d.add_argument("--max-steps", type=int, default=20, help="LM iterations of the nominal fit")
     d.add_argument("--candidate-steps", type=int, default=8, help="LM iterations of each candidate fit")

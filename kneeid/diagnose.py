@@ -31,7 +31,8 @@ Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
    iterations) is not credited to the effect. Residuals within a window are autocorrelated
    (a misfit is a smooth curve), so each LR is divided by the long-run variance factor of the
    comparison (:func:`correlation_factor`, at least 1).
-   Both must pass, and the fitted magnitude must be one the data resolve. When nothing passes the conclusion is ``none``.
+   Both must pass, the cross-validated LR also without its most influential fitted test
+   (:func:`_without_largest`), and the fitted magnitude must be one the data resolve. When nothing passes the conclusion is ``none``.
 
 The report follows ``docs/spec/diagnosis-report.md`` (``report.json``), with ``report.md``
 and figures beside it.
@@ -463,6 +464,24 @@ def _loo_against(alt: dict, null: dict) -> float:
     return float(sum(null[t] if np.isnan(v) and t in null else v for t, v in alt.items()))
 
 
+def _loo_shares(alt: dict, null: dict, scale: float) -> dict:
+    """Each fitted test's share 2 (null_i - alt_i) / scale of a leave-one-out LR (tests where
+    ``alt`` cannot be predicted, nan, left out: they carry no share)."""
+    return {t: 2.0 * (null[t] - v) / scale for t, v in alt.items() if t in null and not np.isnan(v)}
+
+
+def _without_largest(lr_cv: float, shares: dict) -> float:
+    """A cross-validated LR less the share of its most influential fitted test (if that share
+    is a gain): the influence check on the unit of cross-validation. One test that a candidate
+    fits much better than the null model -- the smallest valve opening, where a leak of
+    1.2e-13 kg/(s Pa) stands in for a table entry's misfit (76.5 of a leave-one-out LR of 77.2
+    on the clean bundled data) -- is a finding about that test, not evidence of physics every
+    test shares; a true effect's gain survives the loss of any one test (frictional lag on the
+    2 Hz walk-through: largest share 310 of 1 245)."""
+    top = max(shares.values(), default=0.0)
+    return float(lr_cv - max(top, 0.0)) if np.isfinite(top) else float(lr_cv)
+
+
 def _solve(A, b):
     """A^-1 b for a symmetric positive (semi-)definite A: Cholesky, least squares if singular."""
     try:
@@ -769,6 +788,23 @@ def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candida
 
 # ----------------------------------------------------------------------------- the pipeline
 
+def fitted_candidates(ranking: list, top: int, rivals: int = 1) -> list:
+    """The candidates a diagnosis fits: the ``top`` best-scored, then up to ``rivals`` more,
+    best-scored first, among those whose regimes (:attr:`AbstractEffect.regimes`) share one
+    with the best-scored candidate's. The score is a linearisation at the probe magnitude;
+    effects that act in the same regime leave similar residuals there, and the one whose
+    nonlinear shape matches the recording need not score best: measured on a rig whose seal is
+    three Maxwell-slip elements, frictional lag (velocity reversal, acceleration) scored
+    z = 30.6 and presliding (velocity reversal, rest) 1.6, sixth. Fitting the rival lets the
+    cross-validated criterion choose between them."""
+    chosen = [r["effect"] for r in ranking[:top]]
+    if not chosen:
+        return chosen
+    lead = set(LIBRARY[chosen[0]].regimes)
+    extra = [r["effect"] for r in ranking[top:] if lead & set(LIBRARY[r["effect"]].regimes)]
+    return chosen + extra[:max(rivals, 0)]
+
+
 def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, over, steps: int,
                   log=print) -> list:
     """Profile of a candidate's magnitude, the start of its fit: list of dicts (start, loss,
@@ -823,14 +859,17 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     return profile
 
 
-def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: int = 3, alpha: float = 1e-3,
+def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: int = 3, rivals: int = 1,
+             alpha: float = 1e-3,
              max_steps: int = 20, candidate_steps: int = 8, profile_steps: int = 8, drop_steps: int = 8,
              window: float = 1.0, log=print,
              plots: bool = True, start: Circuit | None = None) -> dict:
     """Run the whole diagnosis on a recording; returns the report (and writes it, with
     figures and ``report.md``, to ``out`` when given). ``candidates``: effect names to
     consider (default: every effect of the library that acts in a configuration the
-    recording has)."""
+    recording has). ``top``: candidates fitted in the order of their scores; ``rivals``: how
+    many more are fitted among those that act in a regime of the best-scored one
+    (:func:`fitted_candidates`)."""
     t_start = time.time()
     out = Path(out) if out is not None else None
     if out is not None:
@@ -932,7 +971,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     nulls = [{"model": "nominal control fit", "loss": L_ctrl, "loss_held": L_held_ctrl, "loss_loo": D_ctrl, "loo": loo_ctrl,
               "r": nom_train.residual_blocks(th_c, st_c, (), over=ref),
               "r_held": nom_held.residual_blocks(thh_ctrl, sh_ctrl, (), over=ref_h) if held else None}]
-    chosen = [r["effect"] for r in ranking[:top]]
+    chosen = fitted_candidates(ranking, top, rivals)
+    if len(chosen) > top:
+        log(f"  also fitted, acting in a regime of {chosen[0]}: {', '.join(chosen[top:])}")
     by_name = {r["effect"]: r for r in ranking}
     done = []
 
@@ -1040,32 +1081,32 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         D = _loo_against(res["loo"], null["loo"])
         lr_loo = 2.0 * (null["loss_loo"] - D) / phi / max(tau, 1.0)
         # Where the cross-validated gain comes from: each fitted test's share of lr_loo.
-        share = {t: 2.0 * (null["loo"][t] - v) / phi / max(tau, 1.0) for t, v in res["loo"].items()
-                 if t in null["loo"] and not np.isnan(v)}
+        share = _loo_shares(res["loo"], null["loo"], phi * max(tau, 1.0))
         by_test = dict(sorted(share.items(), key=lambda kv: -kv[1])[:5]) if np.isfinite(lr_loo) else {}
         lr_cv = lr_loo + (lr_h if held else 0.0)
+        lr_cv_robust = _without_largest(lr_cv, share)
         crit = res["critical"]
         res |= {"loss_loo": D, "lr_train": lr, "lr_held": lr_h, "lr_train_independent": lr_iid, "lr_held_independent": lr_h_iid,
-                "lr_loo": lr_loo, "lr_cv": lr_cv, "loo_lr_by_test": by_test,
+                "lr_loo": lr_loo, "lr_cv": lr_cv, "lr_cv_without_largest": lr_cv_robust, "loo_lr_by_test": by_test,
                 "tests_improved": [int(sum(v > 0 for v in share.values())), len(share)],
                 "correlation_train": tau, "correlation_heldout": tau_h, "null_model": null["model"],
                 "null_loss": null["loss"], "null_loss_heldout": null["loss_held"], "null_loss_loo": null["loss_loo"],
                 # The cross-validated deviance (every test predicted, nothing to penalise):
                 # how accepted candidates that are not nested in each other are ranked.
                 "criterion": 2.0 * D / phi + (2.0 * Lh / phi_h if held else 0.0),
-                "accepted": bool(res["finite"] and lr >= crit and lr_cv >= crit and (lr_h >= 0.0 if held else True)
-                                 and res["resolved"])}
+                "accepted": bool(res["finite"] and lr >= crit and lr_cv >= crit and lr_cv_robust >= crit
+                                 and (lr_h >= 0.0 if held else True) and res["resolved"])}
         log(f"  {'+'.join(combo):40s} against the {null['model']} (loss {null['loss']:.1f}, held out "
             f"{null['loss_held']:.1f}): correlation factor tau {tau:.2f} (fitted), {tau_h:.2f} (held out); "
             f"LR as if independent {lr_iid:.1f}, {lr_h_iid:.1f}")
         log(f"  {'':40s} train LR {lr:10.1f}  held-out LR {lr_h:10.1f}  cross-validated LR {lr_cv:10.1f} "
-            f"(left out one by one {lr_loo:.1f})  (chi2 crit {crit:.1f}, "
+            f"(left out one by one {lr_loo:.1f}; {lr_cv_robust:.1f} without its largest test)  (chi2 crit {crit:.1f}, "
             f"k {res['k']}){'' if res['resolved'] else ', magnitude below resolution'} -> "
             f"{'accepted' if res['accepted'] else 'rejected'}")
         if out is not None:  # partial results of a long run are kept
             done.append({k: res[k] for k in ("combo", "loss", "loss_held", "loss_loo", "loss_effect_removed",
                                               "loss_held_effect_removed", "loss_loo_effect_removed", "k", "lr_train",
-                                              "lr_held", "lr_loo", "lr_cv", "lr_train_independent",
+                                              "lr_held", "lr_loo", "lr_cv", "lr_cv_without_largest", "lr_train_independent",
                                               "lr_held_independent", "correlation_train", "correlation_heldout", "critical",
                                               "null_model", "null_loss", "null_loss_heldout", "null_loss_loo", "criterion",
                                               "loo_lr_by_test", "tests_improved", "loo_left",
@@ -1105,10 +1146,11 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         lr2_h = 2.0 * (single["loss_held"] - fp["loss_held"]) / phi_h / max(tau2_h, 1.0)
         lr2_cv = (2.0 * (_loo_against(single["loo"], null["loo"]) - _loo_against(fp["loo"], single["loo"])) / phi
                   / max(tau2, 1.0) + (lr2_h if held else 0.0))
+        lr2_cv_robust = _without_largest(lr2_cv, _loo_shares(fp["loo"], single["loo"], phi * max(tau2, 1.0)))
         log(f"  second effect given the first: correlation factor tau {tau2:.2f} (fitted), {tau2_h:.2f} (held out)")
         log(f"  second effect given the first: train LR {lr2:.1f}, held-out LR {lr2_h:.1f}, cross-validated LR "
-            f"{lr2_cv:.1f} (crit {crit2:.1f})")
-        if (fp["finite"] and lr2 >= crit2 and lr2_cv >= crit2 and (lr2_h >= 0.0 or not held)
+            f"{lr2_cv:.1f} ({lr2_cv_robust:.1f} without its largest test) (crit {crit2:.1f})")
+        if (fp["finite"] and lr2 >= crit2 and lr2_cv >= crit2 and lr2_cv_robust >= crit2 and (lr2_h >= 0.0 or not held)
                 and fits[pair]["resolved"]):
             conclusion_effects = list(pair)
 
@@ -1138,10 +1180,16 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                              "heldout_lr_independent": f["lr_held_independent"], "null_model": f["null_model"],
                              "null_loss": f["null_loss"], "null_loss_heldout": f["null_loss_heldout"],
                              "criterion": f["criterion"], "cv_lr": f["lr_cv"], "loo_lr": f["lr_loo"],
+                             "cv_lr_without_largest_test": f["lr_cv_without_largest"],
                              "null_loss_loo": f["null_loss_loo"], "loo_lr_by_test": f["loo_lr_by_test"],
                              "tests_improved": f["tests_improved"], "tests_left_to_heldout": f["loo_left"]}
-            sims_n = sims_after if (n,) == best_key and sims_after else _simulate_whole(c_n, rec, ids, log)
-            entry["improvement"] = _improvement(rec, m_nom, metrics(rec, sims_n), held)
+            # Whole-test simulations (initial states estimated, every test) cost minutes each on
+            # a large recording (~5 min per candidate on the bundled data): taken for the
+            # concluded model and the best-ranked candidate only.
+            if (n,) == best_key and sims_after:
+                entry["improvement"] = _improvement(rec, m_nom, metrics(rec, sims_after), held)
+            elif r["rank"] == 1:
+                entry["improvement"] = _improvement(rec, m_nom, metrics(rec, _simulate_whole(c_n, rec, ids, log)), held)
             entry["uncertainty"] = _effect_stderr(f["fitter"], f["problem"], f, n,
                                                   phi * max(f["correlation_train"], 1.0))
         else:
@@ -1237,13 +1285,13 @@ def _improvement(rec, before: dict, after: dict, held) -> dict:
 
 def _effect_stderr(fitter, prob, f, name, phi) -> dict:
     """Standard errors of the effect's parameters (SI) from the Gauss-Newton curvature at its
-    fit, scaled by the over-dispersion, conditional on the nominal parameters."""
+    fit (the window states marginalised, :func:`posterior_precision`'s J^T J, taken by the
+    leave-one-out prediction at the same point and reused), scaled by the over-dispersion,
+    conditional on the nominal parameters."""
     try:
-        lm = fitter.lm(tuple(f["combo"]))
-        full = fitter.full(f["theta"], f["states"], tuple(f["combo"]))
-        _, A, _ = lm.normal_equations(full, prior=False)
+        H = posterior_precision(fitter, tuple(f["combo"]), f["theta"], f["states"])
         idx = prob.effect_slices[name]
-        cov = np.linalg.pinv(A[np.ix_(idx, idx)], rcond=1e-12) * phi
+        cov = np.linalg.pinv(H[np.ix_(idx, idx)], rcond=1e-12) * phi
         se_theta = np.sqrt(np.maximum(np.diag(cov), 0.0))
     except Exception:  # noqa: BLE001 - an uncertainty is a report, never a failure
         return {}
@@ -1275,7 +1323,8 @@ def _evidence(name, entry, r, mismatch, f) -> str:
         imp = entry.get("improvement", {})
         s.append(f"Fitted with the nominal parameters re-estimated: the likelihood-ratio statistic is "
                  f"{f['lr_train']:.1f} on the fitted tests, {f['lr_held']:.1f} on the held-out tests and "
-                 f"{f['lr_cv']:.1f} cross-validated over all tests against a critical {f['critical']:.1f}"
+                 f"{f['lr_cv']:.1f} cross-validated over all tests ({f['lr_cv_without_largest']:.1f} without its "
+                 f"most influential fitted test) against a critical {f['critical']:.1f}"
                  + ("" if f.get("resolved", True) else ", but its fitted magnitude is below what the data resolve")
                  + f", so the effect is {'accepted' if f['accepted'] else 'not supported'}.")
         if f.get("loo_lr_by_test"):
@@ -1385,7 +1434,7 @@ def run_diagnose_cli(args):
     if (out / "report.json").exists() and not getattr(args, "force", False):
         raise SystemExit(f"kneeid diagnose: {out / 'report.json'} exists (use --force to replace it)")
     log = lambda s: print(s, flush=True)
-    diagnose(rec, out, candidates=args.candidates, top=args.top, alpha=args.alpha, max_steps=args.max_steps,
+    diagnose(rec, out, candidates=args.candidates, top=args.top, rivals=args.rivals, alpha=args.alpha, max_steps=args.max_steps,
              candidate_steps=args.candidate_steps, profile_steps=args.profile_steps,
              drop_steps=args.drop_steps, log=log,
              plots=not args.no_plots)

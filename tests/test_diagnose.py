@@ -81,9 +81,45 @@ def test_a_concealed_valve_null_offset_is_found_modelled_and_accepted(tmp_path):
     assert top["effect"] == "valve_null_offset"
     assert rep["conclusion"].split("+")[0] == "valve_null_offset"
     assert top["parameters"]["offset_V"] == pytest.approx(0.05, rel=0.3)
+    assert 0.0 < top["uncertainty"]["offset_V_se"] < 0.3 * 0.05
+    assert "improvement" in top
     doc = json.loads((tmp_path / "report.json").read_text())
     assert doc["format"] == "kneeid-diagnosis" and doc["format_version"] == 1
     assert (tmp_path / "ranking.png").exists() and (tmp_path / "report.md").exists()
+
+
+def test_influence_check_takes_away_the_most_influential_tests_gain_only():
+    """The cross-validated LR less its largest single-test share: the clean bundled data's
+    valve leakage (one test 76.5 of 77.2, cross-validated 38.1 with the held-out tests) drops
+    below any critical value; a gain spread over the tests keeps all but that share; a largest
+    share that is a loss takes nothing away."""
+    from kneeid.diagnose import _loo_shares, _without_largest
+
+    shares = _loo_shares({"a": 10.0, "b": 19.0, "c": np.nan, "d": 30.0},
+                         {"a": 48.25, "b": 20.0, "c": 5.0, "d": 31.0}, 1.0)
+    assert shares == {"a": pytest.approx(76.5), "b": pytest.approx(2.0), "d": pytest.approx(2.0)}
+    assert _without_largest(38.1, shares) == pytest.approx(38.1 - 76.5)
+    assert _without_largest(1245.0, {"x": 310.0, "y": 300.0, "z": 250.0}) == pytest.approx(935.0)
+    assert _without_largest(-5.0, {"x": -1.0, "y": -4.0}) == pytest.approx(-5.0)
+    assert _without_largest(12.0, {}) == pytest.approx(12.0)
+
+
+def test_the_best_scored_candidates_rival_in_its_regime_is_fitted_too():
+    """Top 2 by score, then the best-scored of the rest that shares a regime with the first:
+    frictional lag first (velocity reversal) brings presliding (velocity reversal, rest), not
+    the better-scored pressure dependence (high / low pressure)."""
+    from kneeid.diagnose import fitted_candidates
+
+    order = ["frictional_lag", "valve_leakage", "pressure_dependent_friction", "tube_dynamics", "presliding",
+             "piston_leakage"]
+    ranking = [{"effect": n, "rank": i + 1} for i, n in enumerate(order)]
+    assert fitted_candidates(ranking, 2) == ["frictional_lag", "valve_leakage", "presliding"]
+    assert fitted_candidates(ranking, 2, rivals=0) == ["frictional_lag", "valve_leakage"]
+    assert fitted_candidates(ranking, 2, rivals=5) == ["frictional_lag", "valve_leakage", "presliding"]
+    # valve leakage (small opening, rest): piston leakage is already fitted, presliding next.
+    assert fitted_candidates(ranking[1:], 5) == order[1:] and fitted_candidates(ranking[1:], 3) == [
+        "valve_leakage", "pressure_dependent_friction", "tube_dynamics", "presliding"]
+    assert fitted_candidates([], 3) == []
 
 
 def test_schur_score_is_the_loss_decrease_of_a_linear_problem(rng):

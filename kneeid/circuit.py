@@ -199,7 +199,7 @@ class Circuit(eqx.Module):
             base = inputs.initial[:2]
         else:
             base = jnp.concatenate([inputs.initial[:4], self.friction.initial_state()])
-        ctx = {"u": inputs.command(inputs.t[0]), "v": inputs.initial[3]}
+        ctx = {"u": inputs.command(inputs.t[0]), "v": inputs.initial[3], "friction_model": self.friction}
         return jnp.concatenate([base] + [e.initial_state(configuration, ctx) for e in self.effects])
 
     def prepare(self, inputs: TestInputs) -> dict:
@@ -439,7 +439,7 @@ class Circuit(eqx.Module):
                 return jnp.concatenate([self.friction.state_rate(vv, zf, xx, pa, pb)]
                                        + [e.state_rate(zi, ctx) for e, zi in zip(effects, ze)])
 
-            ctx0 = {"v": v[0], "u": jnp.zeros(())}
+            ctx0 = {"v": v[0], "u": jnp.zeros(()), "friction_model": self.friction}
             z0 = jnp.concatenate([self.friction.initial_state()]
                                  + [e.initial_state("cylinder_driven", ctx0) for e in effects])
             # One L-stable step (Kvaerno5) per sample interval: the drive is known only at the

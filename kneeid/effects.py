@@ -212,6 +212,14 @@ class Presliding(AbstractEffect):
     def n_states(self, configuration):
         return 1 if configuration in self.configurations else 0
 
+    def initial_state(self, configuration, ctx):
+        # The element starts where the regularised Coulomb term is (w = sat(v / epsilon)):
+        # saturated on a rod already sliding, as a multiple-shooting window often starts, and
+        # the effect's force phi F_c (w - sat) zero at t0. From w = 0 every window of a
+        # sliding rod would start with phi of its Coulomb force missing.
+        _, sat = _branch_params(ctx["friction_model"], ctx["v"])
+        return jnp.reshape(sat, (1,))[: self.n_states(configuration)]
+
     def state_rate(self, z, ctx):
         fr = ctx["friction_model"]
         p, _ = _branch_params(fr, ctx["v"])
@@ -451,9 +459,11 @@ class SensorDelay(AbstractEffect):
 
     def observe(self, t, signals):
         out = dict(signals)
-        # Batches pad shorter tests by repeating their last time: nudged apart so the
-        # interpolation never sees repeated knots.
-        t_safe = t + 1e-9 * jnp.arange(t.shape[0])
+        # Batches pad shorter tests by repeating their last time: those knots (only) are
+        # nudged apart so the interpolation never sees repeated knots; nudging every knot moved
+        # a charging vessel's pressure by 0.75 Pa at the null.
+        repeated = jnp.concatenate([jnp.zeros(1), (t[1:] <= t[:-1]).astype(t.dtype)])
+        t_safe = t + 1e-9 * jnp.cumsum(repeated)
         for k, name in enumerate(DELAY_SIGNALS):
             if name in out:
                 out[name] = jnp.interp(t - self.delay_s[k], t_safe, out[name])

@@ -61,7 +61,9 @@ def test_every_candidate_reduces_to_the_nominal_model_at_its_null(circuit, conf)
         for k in ref:
             tol = _NULL_TOL.get(name, 1e-6) * (1e-3 if k == "F" or k == "x" else 1.0)
             dev = float(np.max(np.abs(np.asarray(sim.signals[k]) - np.asarray(ref[k]))))
-            assert dev <= max(tol, 1e-6), (name, k, dev)
+            # Floors: the round-off of another operation order in the rates (measured 1.02e-6 Pa
+            # on a free rod's p_B, ~2e-12 relative).
+            assert dev <= max(tol, 1e-3 if k.startswith("p") else 1e-6), (name, k, dev)
 
 
 @pytest.mark.slow
@@ -210,3 +212,21 @@ def test_time_constants_below_the_floor_are_not_resolved():
     assert make_effect("frictional_lag", {"tau_s": 0.02}).resolved()
     assert not make_effect("valve_spool_dynamics", {"tau_s": 0.0}).resolved()
     assert make_effect("valve_null_offset", {"offset_V": 1e-4}).resolved()  # no floor on a command offset
+
+
+@pytest.mark.parametrize("v0", [0.1, -0.05, 0.0])
+def test_a_dahl_element_starts_where_the_regularised_coulomb_term_is(circuit, v0):
+    """A window that starts on a sliding rod starts its presliding element saturated, so the
+    effect adds no force at t0 (from w = 0 it would remove phi of the Coulomb force there)."""
+    from kneeid.effects import Presliding
+
+    c = _with(circuit, Presliding(phi=0.5, k_N_m=2e5))
+    inp = make_inputs(np.arange(0.0, 0.1, 1.0 / FS), [5.0], [0.0], np.full(20, 7e5), initial=[4e5, 4.6e5, 0.01, v0])
+    y0 = c.initial_state("cylinder_free", inp)
+    w0 = float(y0[-1])
+    assert w0 == pytest.approx(float(np.sign(v0)), abs=1e-6)
+    zf = circuit.friction.initial_state()
+    f_nom = float(circuit.friction_force(jnp.asarray(v0), zf, 0.01, 4e5, 4.6e5))
+    f_eff = float(c.friction_force(jnp.asarray(v0), zf, 0.01, 4e5, 4.6e5, (y0[-1:],)))
+    assert f_eff == pytest.approx(f_nom, abs=1e-9)
+    assert abs(f_nom) > 10.0 or v0 == 0.0  # the Coulomb level the old start removed half of

@@ -128,9 +128,15 @@ def main():
         rep = diagnose(rec, out / name, max_steps=a.max_steps, candidate_steps=a.candidate_steps, top=a.top,
                        log=lambda s: print(f"[{name}] {s}", flush=True))
         top = next(f for f in rep["findings"] if f["rank"] == 1)
-        acc = [f for f in rep["findings"] if f["accepted"] and f["effect"] != "none"]
+        order = rep["conclusion"].split("+")  # strongest first
+        acc = sorted((f for f in rep["findings"] if f["accepted"] and f["effect"] != "none"),
+                     key=lambda f: order.index(f["effect"]) if f["effect"] in order else len(order))
         imp = (acc[0] if acc else top).get("improvement", {})
-        row = {"effects": effects, "seed": seed, "top1": top["effect"], "conclusion": rep["conclusion"],
+        # Top-1: the effect the diagnosis names (the first of its conclusion); the best-scored
+        # candidate where it names none.
+        named = acc[0]["effect"] if acc else top["effect"]
+        row = {"effects": effects, "seed": seed, "top1": named, "top1_by_score": top["effect"],
+               "conclusion": rep["conclusion"],
                "truth": "+".join(sorted(effects)) or "none", "seconds": time.time() - t0, "improvement": imp}
         if imp:
             sig = imp["signal"]
@@ -153,15 +159,17 @@ def main():
 
 
 def _table(summary):
-    lines = ["| scenario | truth | top-1 | conclusion | held-out MAE before -> after | gap closed | magnitude truth / recovered |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| scenario | truth | top-1 (named) | best score | conclusion | held-out MAE before -> after | gap closed "
+             "| magnitude truth / recovered |",
+             "|---|---|---|---|---|---|---|---|"]
     for name, r in summary.items():
         imp = r.get("improvement") or {}
         mae = (f"{imp['signal']} {imp['heldout_mae_before']:.4g} -> {imp['heldout_mae_after']:.4g}" if imp else "")
         gap = f"{100 * r['gap_closed']:.0f} %" if r.get("gap_closed") is not None else ""
         mv = r.get("magnitude_truth_recovered")
         mv = f"{mv[0]:.3g} / {mv[1]:.3g}" if mv else ""
-        lines.append(f"| {name} | {r['truth']} | {r['top1']} | {r['conclusion']} | {mae} | {gap} | {mv} |")
+        lines.append(f"| {name} | {r['truth']} | {r['top1']} | {r.get('top1_by_score', r['top1'])} | {r['conclusion']} "
+                     f"| {mae} | {gap} | {mv} |")
     ok1 = sum(1 for r in summary.values() if r["truth"] != "none" and r["top1"] in r["truth"].split("+"))
     n1 = sum(1 for r in summary.values() if r["truth"] != "none")
     nulls = [r for r in summary.values() if r["truth"] == "none"]

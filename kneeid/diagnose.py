@@ -16,8 +16,9 @@ Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
    command absorbs any valve effect to first order:
    s^T S^-1 s, the score (Lagrange-multiplier) statistic, approximately chi-square with k
    degrees of freedom at the null.
-4. **Modelling** -- the top candidates are fitted alone (and the best two together), warm
-   started from the nominal fit, the nominal parameters re-estimated with them; the other
+4. **Modelling** -- the top candidates, and the best-scored rival of the first (one acting
+   in a regime it acts in, :func:`fitted_candidates`), are fitted alone (and the best two
+   accepted together), warm started from the nominal fit, the nominal parameters re-estimated with them; the other
    candidates are held at their null by a prior (one compiled circuit for all fits). A
    nominal control fit runs the same iterations without any candidate.
 5. **Acceptance** -- quasi-likelihood ratio tests at level ``alpha`` on the training

@@ -18,6 +18,7 @@ the diagnosis was developed.
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -148,8 +149,12 @@ def main():
             row["nominal_over_noise"] = b / floor
         rv = recovered_vs_truth(effects, acc[0] if acc else top)
         row["magnitude_truth_recovered"] = rv
+        # Merged into the file as it is now: another run into the same folder may have added
+        # its rows since this one started (two runs each wrote back only their own start).
+        if summary_path.exists():
+            summary = json.loads(summary_path.read_text()) | summary
         summary[name] = row
-        tmp = summary_path.with_name(summary_path.name + ".tmp")
+        tmp = summary_path.with_name(f"{summary_path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(summary, indent=1, default=float))
         tmp.replace(summary_path)
         (out / "summary.md").write_text(_table(summary))

@@ -822,8 +822,12 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     previous point of its ray (continuation: re-fitting from the nominal values at every point
     needs many more iterations; measured on a pressure-dependent friction at kappa 0.1, 2 held
     iterations from the nominal values left the loss at 2.4x the null's, 9 took it 10 % below).
-    Beyond its first point a ray stops at the first point worse than both the previous one and
-    the null. Losses are over the windows ``over``."""
+    Beyond its first point a ray stops at the first point worse than the previous one (the
+    profile has turned up), and where the bounds leave the magnitude where the previous point
+    had it. A ray whose first point is worse than the null still walks on while its loss falls:
+    a magnitude shape that hurts at the probe can fit far better further out (measured on the
+    presliding scenario: phi 0.3 loss 19 326, 0.6 17 047, the null 11 423; the rule before
+    stopped at 0.6). Losses are over the windows ``over``."""
     cls = LIBRARY[name]
     idx = cp.effect_slices[name]
     lo, hi = cp.param.bounds()
@@ -844,17 +848,19 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     for ray, direction, factors in rays:
         if not np.any(direction):
             continue
-        prev = profile[0]
+        prev, planned = profile[0], None
         for f in factors:
             th = np.asarray(prev["theta"]).copy()
             th[idx] = th_null[idx] + f * direction
             th = np.clip(th, lo, hi)
+            if planned is not None and np.array_equal(th[idx], planned):
+                break  # the bounds hold the magnitude where it was
+            planned = th[idx].copy()
             st = prev["states"]
             if steps > 0:
                 th, st, _, _, _ = tr.run(th, st, free, steps, lambda s: None, hold=idx)
             profile.append(point(f"{ray} x {f:g}", th, st))
-            if not np.isfinite(profile[-1]["loss"]) or (
-                    f != factors[0] and profile[-1]["loss"] > min(prev["loss"], profile[0]["loss"])):
+            if not np.isfinite(profile[-1]["loss"]) or (f != factors[0] and profile[-1]["loss"] > prev["loss"]):
                 break
             prev = profile[-1]
     return profile

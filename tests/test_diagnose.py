@@ -189,8 +189,9 @@ def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_ris
     """``profile_start``: the null first; along the probe's ray (valve null offset 0.02 V per
     step) the concealed 0.03 V offset makes the first point better than the null and the walk
     stops once the loss rises (by 0.08 V at the latest, never 0.16 V); a wrong-signed
-    score estimate's ray is worse than the null and stops at its second point (measured:
-    null 2.8e5, probe x 1 1.2e5, x 2 1.2e5 (stop); estimate x 1 3.8e5, x 2 3.0e5 (stop))."""
+    score estimate's ray is worse than the null throughout and walks on only while its loss
+    falls (measured: null 2.8e5, probe x 1 1.2e5, x 2 1.2e5 (stop); estimate x 1 3.8e5,
+    x 2 3.0e5, ...)."""
     from kneeid import thesis_circuit
     from kneeid.diagnose import _Fitter, _problem, _theta_at, profile_start
     from kneeid.fit import _sigmas
@@ -215,13 +216,15 @@ def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_ris
     probe = [lab for lab in labels if lab.startswith("probe")]
     assert probe[:2] == ["probe x 1", "probe x 2"] and "probe x 8" not in probe
     assert by["probe x 1"]["loss"] < 0.5 * by["null"]["loss"]
-    last = by[probe[-1]]
-    assert last["loss"] > min(by[probe[-2]]["loss"], by["null"]["loss"])   # stopped: the loss rose
+    for ray, n_factors in (("probe", 4), ("score estimate", 3)):
+        losses = [by[lab]["loss"] for lab in labels if lab.startswith(ray)]
+        assert all(b <= a for a, b in zip(losses[:-2], losses[1:-1]))     # walked on while it fell
+        assert len(losses) == n_factors or losses[-1] > losses[-2]         # stopped: the loss rose
     for lab in probe:                                       # magnitudes held at f x probe
         f = float(lab.split("x ")[1])
         assert by[lab]["parameters"]["offset_V"] == pytest.approx(0.02 * f, rel=1e-4)  # pin prior 1e12
     est = [lab for lab in labels if lab.startswith("score estimate")]
-    assert est == ["score estimate x 1", "score estimate x 2"]
+    assert est[:2] == ["score estimate x 1", "score estimate x 2"]
     assert min(by[lab]["loss"] for lab in est) > by["null"]["loss"]
     best = min(prof, key=lambda p: p["loss"])
     assert 0.015 <= best["parameters"]["offset_V"] <= 0.045

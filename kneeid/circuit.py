@@ -200,6 +200,8 @@ class Circuit(eqx.Module):
         else:
             base = jnp.concatenate([inputs.initial[:4], self.friction.initial_state()])
         ctx = {"u": inputs.command(inputs.t[0]), "v": inputs.initial[3], "friction_model": self.friction}
+        if configuration != "vessel":
+            ctx["piston_force"] = self.cylinder.piston_force(inputs.initial[0], inputs.initial[1])
         return jnp.concatenate([base] + [e.initial_state(configuration, ctx) for e in self.effects])
 
     def prepare(self, inputs: TestInputs) -> dict:

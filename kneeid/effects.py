@@ -196,9 +196,16 @@ class FrictionalLag(AbstractEffect):
 
 class Presliding(AbstractEffect):
     """Pre-sliding compliance: a fraction ``phi`` (0-1) of the Coulomb force is carried by a
-    Dahl element (Dahl 1968) of initial stiffness ``k_N_m``: F_d = F_c w, dw/dt = (k / F_c)
-    (v - |v| w), in place of Eq 4.8's linear regularisation, so the seal deflects elastically
-    at reversal and rest instead of creeping."""
+    Dahl element (Dahl 1968, in its force form) in place of Eq 4.8's linear regularisation, so
+    the seal deflects elastically at reversal and rest instead of creeping.
+
+    The element's force F_d = phi F_ref s (F_ref the mean of the two directions' F_c) follows
+    dF_d/dt = phi k (v - |v| F_d / (phi F_c(v))): initial stiffness phi k (``k_N_m`` in N/m),
+    saturating at phi F_c of the direction of motion. Written so, F_d is continuous through a
+    reversal and only its saturation level switches with the direction. (The normalised form
+    F_d = phi F_c(v) w jumped by phi (F_c+ - F_c-) at every reversal: measured against a rig
+    whose seal is three such elements, whole-test x MAE of the 2 Hz free-rod sine 78 um
+    with the rig's own elements mapped in, 11 um in the force form.)"""
 
     phi: Array = eqx.field(converter=jnp.asarray, default=0.0)
     k_N_m: Array = eqx.field(converter=jnp.asarray, default=2e5)
@@ -213,24 +220,42 @@ class Presliding(AbstractEffect):
         return 1 if configuration in self.configurations else 0
 
     def initial_state(self, configuration, ctx):
-        # The element starts where the regularised Coulomb term is (w = sat(v / epsilon)):
-        # saturated on a rod already sliding, as a multiple-shooting window often starts, and
-        # the effect's force phi F_c (w - sat) zero at t0. From w = 0 every window of a
-        # sliding rod would start with phi of its Coulomb force missing.
-        _, sat = _branch_params(ctx["friction_model"], ctx["v"])
-        return jnp.reshape(sat, (1,))[: self.n_states(configuration)]
+        # On a sliding rod the element starts saturated, where the regularised Coulomb term is
+        # (s = sat(v / epsilon) F_c(v) / F_ref), as a multiple-shooting window often starts:
+        # from s = 0 such a window would start with phi of its Coulomb force missing. On a
+        # free rod at rest it starts carrying the pressure load F_p (Eq 4.3) up to its
+        # capacity, s_rest = F_p / ((phi F_ref)^4 + F_p^4)^(1/4) (a smooth clip): a seal
+        # holding a stuck rod is loaded, and on a rod pressed into an end stop it is saturated
+        # in the direction of the load, as the motion that brought it there left it. From
+        # s = 0 a window starting at rest would let the rod spring by F_p / (phi k) at t0.
+        # s = s_slide + (1 - sat^2) s_rest blends the two; the effect's force still vanishes
+        # at phi = 0.
+        fr = ctx["friction_model"]
+        p, sat = _branch_params(fr, ctx["v"])
+        f_ref = _coulomb_reference(fr)
+        s = sat * p["F_cf"] / f_ref
+        if configuration == "cylinder_free" and "piston_force" in ctx:
+            f_p = ctx["piston_force"]
+            cap = self.phi * f_ref
+            s = s + (1.0 - sat**2) * f_p / (cap**4 + f_p**4 + 1e-24) ** 0.25
+        return jnp.reshape(s, (1,))[: self.n_states(configuration)]
 
     def state_rate(self, z, ctx):
         fr = ctx["friction_model"]
         p, _ = _branch_params(fr, ctx["v"])
         v = ctx["v"]
-        return (self.k_N_m / p["F_cf"] * (v - _speed(v) * z[0]))[None]
+        return (self.k_N_m * (v / _coulomb_reference(fr) - _speed(v) * z[0] / p["F_cf"]))[None]
 
     def friction(self, f, z, ctx):
         fr = ctx["friction_model"]
         p, sat = _branch_params(fr, ctx["v"])
-        f_c = ctx["friction_scale"] * p["F_cf"]
-        return f + self.phi * f_c * (z[0] - sat)
+        return f + self.phi * ctx["friction_scale"] * (_coulomb_reference(fr) * z[0] - p["F_cf"] * sat)
+
+
+def _coulomb_reference(fr) -> Array:
+    """F_ref (N): the mean of the two directions' Coulomb levels, the presliding element's
+    force unit."""
+    return 0.5 * (fr.positive.F_cf + fr.negative.F_cf)
 
 
 class PressureDependentFriction(AbstractEffect):

@@ -214,19 +214,49 @@ def test_time_constants_below_the_floor_are_not_resolved():
     assert make_effect("valve_null_offset", {"offset_V": 1e-4}).resolved()  # no floor on a command offset
 
 
-@pytest.mark.parametrize("v0", [0.1, -0.05, 0.0])
+@pytest.mark.parametrize("v0", [0.1, -0.05])
 def test_a_dahl_element_starts_where_the_regularised_coulomb_term_is(circuit, v0):
-    """A window that starts on a sliding rod starts its presliding element saturated, so the
-    effect adds no force at t0 (from w = 0 it would remove phi of the Coulomb force there)."""
+    """A window that starts on a sliding rod starts its presliding element saturated at the
+    direction's Coulomb level, so the effect adds no force at t0 (from w = 0 it would remove
+    phi of the Coulomb force there)."""
     from kneeid.effects import Presliding
 
     c = _with(circuit, Presliding(phi=0.5, k_N_m=2e5))
     inp = make_inputs(np.arange(0.0, 0.1, 1.0 / FS), [5.0], [0.0], np.full(20, 7e5), initial=[4e5, 4.6e5, 0.01, v0])
     y0 = c.initial_state("cylinder_free", inp)
     w0 = float(y0[-1])
-    assert w0 == pytest.approx(float(np.sign(v0)), abs=1e-6)
+    branch = circuit.friction.positive if v0 > 0 else circuit.friction.negative
+    f_ref = 0.5 * float(circuit.friction.positive.F_cf + circuit.friction.negative.F_cf)
+    assert w0 * f_ref == pytest.approx(float(np.sign(v0) * branch.F_cf), rel=1e-6)  # saturated, this direction
     zf = circuit.friction.initial_state()
     f_nom = float(circuit.friction_force(jnp.asarray(v0), zf, 0.01, 4e5, 4.6e5))
     f_eff = float(c.friction_force(jnp.asarray(v0), zf, 0.01, 4e5, 4.6e5, (y0[-1:],)))
     assert f_eff == pytest.approx(f_nom, abs=1e-9)
-    assert abs(f_nom) > 10.0 or v0 == 0.0  # the Coulomb level the old start removed half of
+    assert abs(f_nom) > 10.0  # the Coulomb level a start at w = 0 removed half of
+
+
+@pytest.mark.parametrize("p_b", [4.5e5, 4.2e5, 3.5e5, 6.5e5])
+def test_a_dahl_element_on_a_rod_at_rest_starts_carrying_the_pressure_load(circuit, p_b):
+    """At rest the element starts loaded by the net pressure force F_p (Eq 4.3) up to its
+    capacity phi F_c, so the rod does not spring by F_p / (phi k) at t0; at phi = 0 the start
+    changes nothing."""
+    from kneeid.effects import Presliding
+
+    c = _with(circuit, Presliding(phi=0.8, k_N_m=2e5))
+    inp = make_inputs(np.arange(0.0, 0.1, 1.0 / FS), [5.0], [0.0], np.full(20, 7e5), initial=[4e5, p_b, 0.01, 0.0])
+    w0 = float(c.initial_state("cylinder_free", inp)[-1])
+    f_p = float(circuit.cylinder.piston_force(4e5, p_b))
+    f_c = 0.5 * float(circuit.friction.positive.F_cf + circuit.friction.negative.F_cf)
+    cap = 0.8 * f_c
+    assert abs(w0) <= 1.0
+    assert np.sign(w0) == np.sign(f_p)
+    if abs(f_p) < 0.5 * cap:       # held: the element carries the load (to 2 %)
+        assert 0.8 * f_c * w0 == pytest.approx(f_p, rel=0.02)
+    elif abs(f_p) > 3.0 * cap:     # beyond its capacity: saturated
+        assert abs(w0) > 0.98
+    # The null: phi = 0 adds no force whatever w0 is.
+    c0 = _with(circuit, Presliding(phi=0.0, k_N_m=2e5))
+    y0 = c0.initial_state("cylinder_free", inp)
+    zf = circuit.friction.initial_state()
+    assert float(c0.friction_force(jnp.asarray(0.0), zf, 0.01, 4e5, p_b, (y0[-1:],))) == pytest.approx(
+        float(circuit.friction_force(jnp.asarray(0.0), zf, 0.01, 4e5, p_b)), abs=1e-12)

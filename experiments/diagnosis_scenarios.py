@@ -116,6 +116,7 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     summary_path = out / "summary.json"
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    mine = {}  # the rows this run wrote
     for name, effects, seed in scen:
         if name in summary:
             print(f"{name}: done earlier ({summary[name]['conclusion']})")
@@ -149,11 +150,11 @@ def main():
             row["nominal_over_noise"] = b / floor
         rv = recovered_vs_truth(effects, acc[0] if acc else top)
         row["magnitude_truth_recovered"] = rv
-        # Merged into the file as it is now: another run into the same folder may have added
-        # its rows since this one started (two runs each wrote back only their own start).
-        if summary_path.exists():
-            summary = json.loads(summary_path.read_text()) | summary
-        summary[name] = row
+        # This run's rows merged into the file as it is now: another run into the same folder
+        # may have added or rewritten rows since this one started (two runs each wrote back
+        # only their own start).
+        mine[name] = row
+        summary = (json.loads(summary_path.read_text()) if summary_path.exists() else {}) | mine
         tmp = summary_path.with_name(f"{summary_path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(summary, indent=1, default=float))
         tmp.replace(summary_path)

@@ -18,9 +18,10 @@ Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
    degrees of freedom at the null.
 4. **Modelling** -- the top candidates, and the best-scored rival of the first (one acting
    in a regime it acts in, :func:`fitted_candidates`), are fitted alone (and the best two
-   accepted together), warm started from the nominal fit, the nominal parameters re-estimated with them; the other
-   candidates are held at their null by a prior (one compiled circuit for all fits). A
-   nominal control fit runs the same iterations without any candidate.
+   accepted together), the nominal parameters re-estimated with them: warm started from the
+   nominal fit (along a profile of the magnitude, :func:`profile_start`) and, for each one
+   alone, also from the nominal fit's own start (:func:`cold_start`); the better fit is kept.
+   A nominal control fit runs the same iterations without any candidate.
 5. **Acceptance** -- quasi-likelihood ratio tests at level ``alpha`` on the training
    windows and on the held-out tests' windows (every parameter fixed, only the windows'
    initial states re-estimated): 2 (L_nominal - L_candidate) / phi >= chi2_k(1 - alpha), with the
@@ -866,17 +867,59 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     return profile
 
 
+def cold_start(tr: _Fitter, cp: _Problem, name: str, theta_start: np.ndarray, starts, screen_steps: int,
+               steps: int, over, log=print) -> tuple:
+    """The candidate's fit from the nominal fit's own start: (theta, states, screen), the
+    nuisance entries of ``theta_start`` (theta of ``cp`` at the values the nominal fit started
+    from), the effect at each of ``starts`` (field -> value) re-fitted with its magnitude held
+    for ``screen_steps`` LM iterations, the best of them released for ``steps`` more;
+    ``screen``: list of (start, loss) of the held points. Losses are over the windows
+    ``over``.
+
+    The warm start (:func:`profile_start`) begins where the nominal fit has absorbed what it
+    could of the effect, and from there an effect of the right shape can be uphill all the way:
+    measured on a rig whose seal is three Maxwell-slip elements, presliding phi 1 / k 4e5 N/m
+    held from the control fit 18 872 (free 16 432 after 8 iterations), the null 11 423, while
+    from the thesis start the same candidate fitted 4 441. Started where the nominal fit
+    started, with as many iterations as it had, the candidate gets the nominal model's own
+    chance; the nominal model re-fitted from there (:func:`null_refit`) is one more null."""
+    idx = cp.effect_slices[name]
+    lo, hi = cp.param.bounds()
+    free = (name,)
+    screen, best = [], None
+    for values in starts:
+        th = np.asarray(theta_start, float).copy()
+        th[idx] = _theta_at(cp, {name: values})[idx]
+        th = np.clip(th, lo, hi)
+        st = {}
+        if screen_steps > 0:
+            th, st, _, _, _ = tr.run(th, st, free, screen_steps, lambda s: None, hold=idx)
+        L = float(tr.loss(th, st, free, over=over))
+        label = ", ".join(f"{k} {v:g}" if np.ndim(v) == 0 else f"{k} {np.round(v, 6).tolist()}"
+                          for k, v in values.items())
+        log(f"    cold start {name} {label:28s} loss {L:.1f}")
+        screen.append({"start": label, "loss": L})
+        if np.isfinite(L) and (best is None or L < best[0]):
+            best = (L, th, st)
+    if best is None:
+        return None, None, screen
+    th, st, _, _, _ = tr.run(best[1], best[2], free, steps, lambda s: log("    cold: " + s))
+    return th, st, screen
+
+
 def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: int = 3, rivals: int = 1,
              alpha: float = 1e-3,
              max_steps: int = 20, candidate_steps: int = 8, profile_steps: int = 8, drop_steps: int = 8,
-             window: float = 1.0, log=print,
+             screen_steps: int = 3, cold: bool = True, window: float = 1.0, log=print,
              plots: bool = True, start: Circuit | None = None) -> dict:
     """Run the whole diagnosis on a recording; returns the report (and writes it, with
     figures and ``report.md``, to ``out`` when given). ``candidates``: effect names to
     consider (default: every effect of the library that acts in a configuration the
     recording has). ``top``: candidates fitted in the order of their scores; ``rivals``: how
     many more are fitted among those that act in a regime of the best-scored one
-    (:func:`fitted_candidates`)."""
+    (:func:`fitted_candidates`). ``cold``: each candidate is also fitted from the nominal
+    fit's own start (:func:`cold_start`, ``screen_steps`` held iterations per start, then
+    ``max_steps``), and the better fit of the two kept."""
     t_start = time.time()
     out = Path(out) if out is not None else None
     if out is not None:
@@ -917,6 +960,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             np.savez(tmp, theta=th_n, names=np.asarray(nom_prob.names), iterations=it, converged=conv,
                      state_names=np.asarray(list(states)), state_values=np.asarray(list(states.values())))
             tmp.replace(saved)
+    theta_start = _theta_at(nom_prob, {})  # where the nominal fit started (cold_start)
     nominal = nom_prob.param.unpack(jnp.asarray(th_n), nom_prob.base)
     prob = _problem(nominal, candidates)
     theta_nom = _theta_at(prob, {})
@@ -989,16 +1033,34 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # started at their probe magnitudes (several have no gradient at the null).
         cp = _problem(control, list(combo))
         tr = _Fitter(cp, rec, train, sigmas, window)
-        profile = []
+        profile, screen, origin = [], [], "warm"
 
         def fit():
-            nonlocal profile
+            nonlocal profile, screen, origin
             if len(combo) == 1:
                 n = combo[0]
                 profile = profile_start(tr, cp, n, st_c, by_name[n]["estimate"], ref, profile_steps, log)
                 ok = [p for p in profile if np.isfinite(p["loss"])]
                 best = min(ok, key=lambda p: p["loss"]) if ok else profile[0]
                 th0, st0 = best["theta"], best["states"]
+                th, st, _, _, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: log("    " + s))
+                points = [(th, st)]
+                if cold:
+                    th_s = _transfer(theta_start, nom_prob.names, cp.names, _theta_at(cp, {}))
+                    th_k, st_k, screen = cold_start(tr, cp, n, th_s, (LIBRARY[n].probe,) + tuple(LIBRARY[n].starts),
+                                                    screen_steps, max_steps, ref, log)
+                    if th_k is not None:
+                        L_w, L_k = tr.loss(th, st, tuple(combo), over=ref), tr.loss(th_k, st_k, tuple(combo), over=ref)
+                        log(f"    {n}: warm-started fit {L_w:.1f}, cold-started {L_k:.1f}")
+                        points = [(th_k, st_k), (th, st)] if L_k < L_w else [(th, st), (th_k, st_k)]
+                        origin = "cold" if L_k < L_w else "warm"
+                if kept is not None:
+                    _write_json(kept.with_suffix(".profile.json"), {
+                        "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile],
+                        "cold_start": screen, "origin": origin})
+                # The null model re-fitted from each fit (see below), the kept one's first.
+                return points[:1] + [null_refit(tr, cp, combo, th_p, st_p, drop_steps, lambda s: log("    drop: " + s))
+                                     for th_p, st_p in points]
             else:
                 # A pair starts from its members' own fits: one member's fit (nuisance
                 # parameters and magnitude) with the other at its null or at its own fitted
@@ -1009,18 +1071,17 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 k_best = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
                 th0, st0 = starts[k_best]
             th, st, _, _, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: log("    " + s))
-            if kept is not None:
-                _write_json(kept.with_suffix(".profile.json"), {"profile": [
-                    {k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile]})
             # The null model re-fitted from the candidate's fit (see below).
             return [(th, st), null_refit(tr, cp, combo, th, st, drop_steps, lambda s: log("    drop: " + s))]
 
         kept = out / "fits" / ("+".join(combo) + ".npz") if out is not None else None
         key = np.concatenate([th_c, [candidate_steps, profile_steps, drop_steps]]
+                             + ([max_steps, screen_steps, float(cold)] if len(combo) == 1 else [])
                              + ([fits[(m,)]["theta"] for m in combo] if len(combo) > 1 else []))
-        [(th, st), (th_null, st_null)] = _cached(kept, key, fit, log)
+        [(th, st), (th_null, st_null), *more_nulls] = _cached(kept, key, fit, log)
         if not profile and kept is not None and kept.with_suffix(".profile.json").exists():
-            profile = json.loads(kept.with_suffix(".profile.json").read_text())["profile"]
+            doc = json.loads(kept.with_suffix(".profile.json").read_text())
+            profile, screen, origin = doc["profile"], doc.get("cold_start", []), doc.get("origin", "warm")
         L = tr.loss(th, st, tuple(combo), over=ref)
         held_fitter = _Fitter(cp, rec, held, sigmas, window, pin_globals=True) if held else None
         Lh, sh, thh = (held_fitter.heldout_fit(th, tuple(combo), over=ref_h,
@@ -1030,12 +1091,26 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # and its projection onto the nuisance parameters taken over by them (null_refit): a
         # candidate fit also moves the nuisance parameters (and runs more iterations than the
         # control fit); a gain that stays when the effect itself is removed is not the effect's.
-        L_drop = tr.loss(th_null, st_null, (), over=ref)
-        loo_drop = loo_losses(tr, (), th_null, st_null, over=ref)
-        D_drop = sum(loo_drop.values())
-        Lh_drop, sh_drop, thh_drop = (held_fitter.heldout_fit(th_null, (), over=ref_h,
-                                                              prior=posterior_precision(tr, (), th_null, st_null))
-                                      if held else (L_held_ctrl, {}, th_null))
+        def null_model(label, th_0, st_0, L_0=None):
+            L_0 = tr.loss(th_0, st_0, (), over=ref) if L_0 is None else L_0
+            loo_0 = loo_losses(tr, (), th_0, st_0, over=ref)
+            Lh_0, sh_0, thh_0 = (held_fitter.heldout_fit(th_0, (), over=ref_h, prior=posterior_precision(tr, (), th_0, st_0))
+                                 if held else (L_held_ctrl, {}, th_0))
+            ok = np.isfinite(L_0) and np.isfinite(Lh_0) and np.isfinite(sum(loo_0.values()))
+            return {"model": label, "loss": L_0, "loss_held": Lh_0, "loss_loo": sum(loo_0.values()), "loo": loo_0,
+                    "r": tr.residual_blocks(th_0, st_0, (), over=ref) if ok else None,
+                    "r_held": held_fitter.residual_blocks(thh_0, sh_0, (), over=ref_h) if held and ok else None}
+
+        drop = null_model("nominal re-fitted from the " + "+".join(combo) + " fit", th_null, st_null)
+        L_drop, Lh_drop, D_drop = drop["loss"], drop["loss_held"], drop["loss_loo"]
+        # The nominal model re-fitted from the other start's fit: a null only where it fits
+        # the training tests better than this one (the null model is the best on them).
+        extra = []
+        for th_o, st_o in more_nulls:
+            L_o = tr.loss(th_o, st_o, (), over=ref)
+            if np.isfinite(L_o) and L_o < L_drop:
+                extra.append(null_model("nominal re-fitted from the " + "+".join(combo) + " fit's other start",
+                                        th_o, st_o, L_o))
         loo = loo_losses(tr, combo, th, st, over=ref, pin=combo)
         # A test that alone informs the effect (nan) counts with the control's loss here; the
         # comparison with the null model (judge) substitutes the null's.
@@ -1054,7 +1129,6 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 + "); rejected")
         # Residuals (for the correlation of each comparison), taken now: the compiled
         # functions are released after each fit.
-        finite_drop = np.isfinite(L_drop) and np.isfinite(Lh_drop) and np.isfinite(D_drop)
         res = {"failures": failures, "combo": list(combo), "theta": th, "states": st, "loss": L, "loss_held": Lh, "k": k,
                "loss_loo": D, "loo": loo, "loo_left": left, "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
                "loss_loo_effect_removed": D_drop,
@@ -1062,13 +1136,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                "resolved": resolved, "finite": finite,
                "r": tr.residual_blocks(th, st, tuple(combo), over=ref) if finite else None,
                "r_held": (held_fitter.residual_blocks(thh, sh, tuple(combo), over=ref_h) if held and finite else None),
-               "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile]}
+               "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile],
+               "cold_start": screen, "origin": origin}
         if len(combo) == 1:  # the null model is chosen among these before any pair is fitted
-            nulls.append({"model": "nominal re-fitted from the " + "+".join(combo) + " fit", "loss": L_drop,
-                          "loss_held": Lh_drop, "loss_loo": D_drop, "loo": loo_drop,
-                          "r": tr.residual_blocks(th_null, st_null, (), over=ref) if finite_drop else None,
-                          "r_held": (held_fitter.residual_blocks(thh_drop, sh_drop, (), over=ref_h)
-                                     if held and finite_drop else None)})
+            nulls.extend([drop] + extra)
         log(f"  {'+'.join(combo):40s} loss {L:.1f} (control {L_ctrl:.1f}, effect removed {L_drop:.1f}); "
             f"held out {Lh:.1f} ({L_held_ctrl:.1f}, {Lh_drop:.1f}); left out one by one {D:.1f} "
             f"({D_ctrl:.1f}, {D_drop:.1f})" + (f"; {', '.join(left)} left to the held-out comparison" if left else ""))
@@ -1117,7 +1188,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                               "lr_held_independent", "correlation_train", "correlation_heldout", "critical",
                                               "null_model", "null_loss", "null_loss_heldout", "null_loss_loo", "criterion",
                                               "loo_lr_by_test", "tests_improved", "loo_left",
-                                              "resolved", "accepted", "profile", "failures")} | {"parameters": {
+                                              "resolved", "accepted", "profile", "cold_start", "origin", "failures")} | {"parameters": {
                 e.name: e.values() for e in res["circuit"].effects if e.name in combo}})
             _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,
                                                       "fits": done})
@@ -1189,7 +1260,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                              "criterion": f["criterion"], "cv_lr": f["lr_cv"], "loo_lr": f["lr_loo"],
                              "cv_lr_without_largest_test": f["lr_cv_without_largest"],
                              "null_loss_loo": f["null_loss_loo"], "loo_lr_by_test": f["loo_lr_by_test"],
-                             "tests_improved": f["tests_improved"], "tests_left_to_heldout": f["loo_left"]}
+                             "tests_improved": f["tests_improved"], "tests_left_to_heldout": f["loo_left"],
+                             "fit_start": ("the nominal fit's own start" if f["origin"] == "cold"
+                                           else "the nominal control fit")}
             # Whole-test simulations (initial states estimated, every test) cost minutes each on
             # a large recording (~5 min per candidate on the bundled data): taken for the
             # concluded model and the best-ranked candidate only.
@@ -1443,10 +1516,11 @@ def run_diagnose_cli(args):
     log = lambda s: print(s, flush=True)
     diagnose(rec, out, candidates=args.candidates, top=args.top, rivals=args.rivals, alpha=args.alpha, max_steps=args.max_steps,
              candidate_steps=args.candidate_steps, profile_steps=args.profile_steps,
-             drop_steps=args.drop_steps, log=log,
+             drop_steps=args.drop_steps, screen_steps=args.screen_steps, cold=not args.no_cold, log=log,
              plots=not args.no_plots)
 
 
-__all__ = ["diagnose", "diagnosis_split", "locate_mismatch", "regime", "score_candidates", "profile_start", "null_refit",
+__all__ = ["diagnose", "diagnosis_split", "locate_mismatch", "regime", "score_candidates", "profile_start", "cold_start",
+           "null_refit",
            "correlation_factor", "report_markdown",
            "NOMINAL_GROUPS"]

@@ -52,9 +52,11 @@ class AbstractEffect(eqx.Module):
     ``name``: the vocabulary name; ``parameters``: field -> (kind, scale) for the
     parametrisation (kinds of :class:`kneeid.fit.Parametrisation`: ``nonneg`` for magnitudes
     >= 0 whose null is 0, ``affine0`` for signed values about 0, ``log``, ``clip01``);
-    ``null``/``probe``: field -> value; ``configurations``: where the effect acts;
-    ``regimes``: the operating regimes where its residual signature is expected (used in the
-    evidence sentences of a diagnosis)."""
+    ``null``/``probe``: field -> value; ``starts``: further values (each field -> value) a
+    diagnosis tries, with the probe, as starts of the candidate's fit from the nominal fit's
+    own start (effects whose shape parameter changes the fit's basin, not only its scale);
+    ``configurations``: where the effect acts; ``regimes``: the operating regimes where its
+    residual signature is expected (used in the evidence sentences of a diagnosis)."""
 
     name: ClassVar[str]
     parameters: ClassVar[dict]
@@ -62,6 +64,7 @@ class AbstractEffect(eqx.Module):
     probe: ClassVar[dict]
     configurations: ClassVar[tuple]
     regimes: ClassVar[tuple] = ()
+    starts: ClassVar[tuple] = ()
 
     def n_states(self, configuration: str) -> int:
         return 0
@@ -213,6 +216,12 @@ class Presliding(AbstractEffect):
     parameters: ClassVar[dict] = {"phi": ("clip01", 1.0), "k_N_m": ("log", 1e5)}
     null: ClassVar[dict] = {"phi": 0.0, "k_N_m": 2e5}
     probe: ClassVar[dict] = {"phi": 0.3, "k_N_m": 2e5}
+    # The whole Coulomb force in one element (Dahl's own model) at stiffnesses a half decade
+    # apart: the presliding distance F_c / k sets where the element's hysteresis falls, and
+    # the fit does not travel between them from a start at the wrong one (measured on a rig
+    # with three elements: at the rig's nominal parameters, phi 1 with k 2e5 left the
+    # windowed loss at 19 414, with k 4e5 at 5 997, and the probe's phi 0.3 at 35 229).
+    starts: ClassVar[tuple] = ({"phi": 1.0, "k_N_m": 1e5}, {"phi": 1.0, "k_N_m": 3e5}, {"phi": 1.0, "k_N_m": 1e6})
     configurations: ClassVar[tuple] = ("cylinder_free", "cylinder_driven")
     regimes: ClassVar[tuple] = ("velocity reversal", "rest")
 

@@ -230,6 +230,40 @@ def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_ris
     assert 0.015 <= best["parameters"]["offset_V"] <= 0.045
 
 
+def test_cold_start_screens_each_start_held_and_releases_the_best():
+    """``cold_start``: from a start of the nuisance parameters (here the thesis values, as the
+    nominal fit starts), each start of the effect is screened with its magnitude held, and the
+    best-screened one is released: a 0.03 V valve null offset, started at +0.02 V and at the
+    wrong-signed -0.02 V (measured: screened losses 3.8e5 and 2.2e6, released fit 975 at
+    0.0300 V)."""
+    from kneeid import thesis_circuit
+    from kneeid.diagnose import _Fitter, _problem, _theta_at, cold_start
+    from kneeid.fit import _sigmas
+    from kneeid.protocols import orifice_protocols
+    from kneeid.rig import VirtualRig
+
+    protos = [p for p in orifice_protocols() if p.test_id in {"orifice_A_charge_5p4", "orifice_A_discharge_4p6"}]
+    rec = VirtualRig(effects={"valve_null_offset": {"offset_V": 0.03}}, seed=8).record(protos, output_rate_hz=200.0)
+    ids = list(rec.tests)
+    name = "valve_null_offset"
+    prob = _problem(thesis_circuit(), [name])
+    tr = _Fitter(prob, rec, ids, _sigmas(rec, ids), 1.0)
+    th_s = _theta_at(prob, {})
+    lines = []
+    th, st, screen = cold_start(tr, prob, name, th_s, ({"offset_V": -0.02}, {"offset_V": 0.02}), 2, 6, None,
+                                log=lines.append)
+    assert [p["start"] for p in screen] == ["offset_V -0.02", "offset_V 0.02"]
+    assert screen[1]["loss"] < 0.5 * screen[0]["loss"]
+    assert any(s.startswith("    cold:") for s in lines)       # the released fit ran
+    c = prob.param.unpack(th, prob.base)
+    offset = next(e.values() for e in c.effects if e.name == name)["offset_V"]
+    assert offset == pytest.approx(0.03, abs=0.002)
+    assert tr.loss(th, st, (name,)) < 0.01 * screen[1]["loss"]
+    # A start whose every solve fails is no start: nothing is released.
+    bad = cold_start(tr, prob, name, np.full_like(th_s, np.nan), ({"offset_V": 0.02},), 0, 1, None, log=lambda s: None)
+    assert bad[0] is None and len(bad[2]) == 1
+
+
 def test_pair_starts_combine_the_members_fits_by_name():
     from types import SimpleNamespace
 

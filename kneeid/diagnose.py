@@ -1076,7 +1076,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
 
         kept = out / "fits" / ("+".join(combo) + ".npz") if out is not None else None
         key = np.concatenate([th_c, [candidate_steps, profile_steps, drop_steps]]
-                             + ([max_steps, screen_steps, float(cold)] if len(combo) == 1 else [])
+                             + ([[max_steps, screen_steps, float(cold)]] if len(combo) == 1 else [])
                              + ([fits[(m,)]["theta"] for m in combo] if len(combo) > 1 else []))
         [(th, st), (th_null, st_null), *more_nulls] = _cached(kept, key, fit, log)
         if not profile and kept is not None and kept.with_suffix(".profile.json").exists():

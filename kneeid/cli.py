@@ -215,10 +215,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--no-plots", action="store_true")
     d.add_argument("--screen-steps", type=int, default=3,
                    help="LM iterations, magnitude held, screening each start of a candidate's fit from the nominal "
-                        "fit's own start")
+                        "fit's start and the prior values")
     d.add_argument("--no-cold", action="store_true",
                    help="fit each candidate only warm-started from the nominal control fit, not also from the "
-                        "nominal fit's own start")
+                        "nominal fit's start and the prior values")
     d.add_argument("--force", action="store_true", help="replace an existing report")
     d.set_defaults(func=cmd_diagnose)
     return p

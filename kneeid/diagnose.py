@@ -20,7 +20,8 @@ Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
    in a regime it acts in, :func:`fitted_candidates`), are fitted alone (and the best two
    accepted together), the nominal parameters re-estimated with them: warm started from the
    nominal fit (along a profile of the magnitude, :func:`profile_start`) and, for each one
-   alone, also from the nominal fit's own start (:func:`cold_start`); the better fit is kept.
+   alone, also from the nominal fit's start and the prior values (:func:`cold_start`); the
+   better fit is kept.
    A nominal control fit runs the same iterations without any candidate.
 5. **Acceptance** -- quasi-likelihood ratio tests at level ``alpha`` on the training
    windows and on the held-out tests' windows (every parameter fixed, only the windows'
@@ -867,12 +868,12 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     return profile
 
 
-def cold_start(tr: _Fitter, cp: _Problem, name: str, theta_start: np.ndarray, starts, screen_steps: int,
+def cold_start(tr: _Fitter, cp: _Problem, name: str, theta_starts, starts, screen_steps: int,
                steps: int, over, log=print) -> tuple:
-    """The candidate's fit from the nominal fit's own start: (theta, states, screen), the
-    nuisance entries of ``theta_start`` (theta of ``cp`` at the values the nominal fit started
-    from), the effect at each of ``starts`` (field -> value) re-fitted with its magnitude held
-    for ``screen_steps`` LM iterations, the best of them released for ``steps`` more;
+    """The candidate's fit from where the nominal fit started: (theta, states, screen).
+    ``theta_starts``: (label, theta of ``cp``) pairs, the nuisance parameters' starts; at each,
+    the effect at each of ``starts`` (field -> value) is re-fitted with its magnitude held for
+    ``screen_steps`` LM iterations, and the best of these points released for ``steps`` more;
     ``screen``: list of (start, loss) of the held points. Losses are over the windows
     ``over``.
 
@@ -880,27 +881,30 @@ def cold_start(tr: _Fitter, cp: _Problem, name: str, theta_start: np.ndarray, st
     could of the effect, and from there an effect of the right shape can be uphill all the way:
     measured on a rig whose seal is three Maxwell-slip elements, presliding phi 1 / k 4e5 N/m
     held from the control fit 18 872 (free 16 432 after 8 iterations), the null 11 423, while
-    from the thesis start the same candidate fitted 4 441. Started where the nominal fit
-    started, with as many iterations as it had, the candidate gets the nominal model's own
-    chance; the nominal model re-fitted from there (:func:`null_refit`) is one more null."""
+    from the thesis values the same candidate fitted 4 441. The quasi-static friction map
+    (:func:`kneeid.classic.initial_friction_from_map`) the nominal fit starts from is itself
+    bent by such an effect: from it the same start fitted 14 230. So the starts are the
+    nominal fit's and the prior values it was made from; the nominal model re-fitted from the
+    released fit (:func:`null_refit`) is one more null."""
     idx = cp.effect_slices[name]
     lo, hi = cp.param.bounds()
     free = (name,)
     screen, best = [], None
-    for values in starts:
-        th = np.asarray(theta_start, float).copy()
-        th[idx] = _theta_at(cp, {name: values})[idx]
-        th = np.clip(th, lo, hi)
-        st = {}
-        if screen_steps > 0:
-            th, st, _, _, _ = tr.run(th, st, free, screen_steps, lambda s: None, hold=idx)
-        L = float(tr.loss(th, st, free, over=over))
-        label = ", ".join(f"{k} {v:g}" if np.ndim(v) == 0 else f"{k} {np.round(v, 6).tolist()}"
-                          for k, v in values.items())
-        log(f"    cold start {name} {label:28s} loss {L:.1f}")
-        screen.append({"start": label, "loss": L})
-        if np.isfinite(L) and (best is None or L < best[0]):
-            best = (L, th, st)
+    for where, theta_start in theta_starts:
+        for values in starts:
+            th = np.asarray(theta_start, float).copy()
+            th[idx] = _theta_at(cp, {name: values})[idx]
+            th = np.clip(th, lo, hi)
+            st = {}
+            if screen_steps > 0:
+                th, st, _, _, _ = tr.run(th, st, free, screen_steps, lambda s: None, hold=idx)
+            L = float(tr.loss(th, st, free, over=over))
+            label = where + ": " + ", ".join(f"{k} {v:g}" if np.ndim(v) == 0 else f"{k} {np.round(v, 6).tolist()}"
+                                             for k, v in values.items())
+            log(f"    cold start {name} {label:50s} loss {L:.1f}")
+            screen.append({"start": label, "loss": L})
+            if np.isfinite(L) and (best is None or L < best[0]):
+                best = (L, th, st)
     if best is None:
         return None, None, screen
     th, st, _, _, _ = tr.run(best[1], best[2], free, steps, lambda s: log("    cold: " + s))
@@ -918,8 +922,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     recording has). ``top``: candidates fitted in the order of their scores; ``rivals``: how
     many more are fitted among those that act in a regime of the best-scored one
     (:func:`fitted_candidates`). ``cold``: each candidate is also fitted from the nominal
-    fit's own start (:func:`cold_start`, ``screen_steps`` held iterations per start, then
-    ``max_steps``), and the better fit of the two kept."""
+    fit's start and from the prior values it was made from (:func:`cold_start`,
+    ``screen_steps`` held iterations per start, then ``max_steps``), and the better fit of the
+    warm and the cold one kept."""
     t_start = time.time()
     out = Path(out) if out is not None else None
     if out is not None:
@@ -932,6 +937,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     log(f"kneeid diagnose: {len(rec.tests)} tests ({len(train)} fitted, {len(held)} held out); "
         f"{len(candidates)} candidate effects")
     circuit = start if start is not None else thesis_circuit()
+    prior_circuit = circuit
     sigmas = _sigmas(rec, list(rec.tests))
 
     # 1. nominal fit ----------------------------------------------------------------
@@ -960,7 +966,11 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             np.savez(tmp, theta=th_n, names=np.asarray(nom_prob.names), iterations=it, converged=conv,
                      state_names=np.asarray(list(states)), state_values=np.asarray(list(states.values())))
             tmp.replace(saved)
-    theta_start = _theta_at(nom_prob, {})  # where the nominal fit started (cold_start)
+    # Where the nominal fit started, and the values it was made from (cold_start).
+    theta_starts = [("nominal start", _theta_at(nom_prob, {}))]
+    th_prior = np.array(nom_prob.param.pack(_all_candidates(prior_circuit, [])))
+    if not np.allclose(th_prior, theta_starts[0][1]):
+        theta_starts.append(("prior values", th_prior))
     nominal = nom_prob.param.unpack(jnp.asarray(th_n), nom_prob.base)
     prob = _problem(nominal, candidates)
     theta_nom = _theta_at(prob, {})
@@ -1046,14 +1056,15 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 th, st, _, _, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: log("    " + s))
                 points = [(th, st)]
                 if cold:
-                    th_s = _transfer(theta_start, nom_prob.names, cp.names, _theta_at(cp, {}))
+                    th_s = [(w, _transfer(th_w, nom_prob.names, cp.names, _theta_at(cp, {}))) for w, th_w in theta_starts]
                     th_k, st_k, screen = cold_start(tr, cp, n, th_s, (LIBRARY[n].probe,) + tuple(LIBRARY[n].starts),
                                                     screen_steps, max_steps, ref, log)
                     if th_k is not None:
                         L_w, L_k = tr.loss(th, st, tuple(combo), over=ref), tr.loss(th_k, st_k, tuple(combo), over=ref)
                         log(f"    {n}: warm-started fit {L_w:.1f}, cold-started {L_k:.1f}")
                         points = [(th_k, st_k), (th, st)] if L_k < L_w else [(th, st), (th_k, st_k)]
-                        origin = "cold" if L_k < L_w else "warm"
+                        ok = [p for p in screen if np.isfinite(p["loss"])]
+                        origin = ("cold start at " + min(ok, key=lambda p: p["loss"])["start"]) if L_k < L_w else "warm"
                 if kept is not None:
                     _write_json(kept.with_suffix(".profile.json"), {
                         "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile],
@@ -1076,7 +1087,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
 
         kept = out / "fits" / ("+".join(combo) + ".npz") if out is not None else None
         key = np.concatenate([th_c, [candidate_steps, profile_steps, drop_steps]]
-                             + ([[max_steps, screen_steps, float(cold)]] if len(combo) == 1 else [])
+                             + ([[max_steps, screen_steps, float(cold), len(theta_starts)]] if len(combo) == 1 else [])
                              + ([fits[(m,)]["theta"] for m in combo] if len(combo) > 1 else []))
         [(th, st), (th_null, st_null), *more_nulls] = _cached(kept, key, fit, log)
         if not profile and kept is not None and kept.with_suffix(".profile.json").exists():
@@ -1261,8 +1272,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                              "cv_lr_without_largest_test": f["lr_cv_without_largest"],
                              "null_loss_loo": f["null_loss_loo"], "loo_lr_by_test": f["loo_lr_by_test"],
                              "tests_improved": f["tests_improved"], "tests_left_to_heldout": f["loo_left"],
-                             "fit_start": ("the nominal fit's own start" if f["origin"] == "cold"
-                                           else "the nominal control fit")}
+                             "fit_start": "the nominal control fit" if f["origin"] == "warm" else f["origin"]}
             # Whole-test simulations (initial states estimated, every test) cost minutes each on
             # a large recording (~5 min per candidate on the bundled data): taken for the
             # concluded model and the best-ranked candidate only.

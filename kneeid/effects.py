@@ -216,12 +216,13 @@ class Presliding(AbstractEffect):
     parameters: ClassVar[dict] = {"phi": ("clip01", 1.0), "k_N_m": ("log", 1e5)}
     null: ClassVar[dict] = {"phi": 0.0, "k_N_m": 2e5}
     probe: ClassVar[dict] = {"phi": 0.3, "k_N_m": 2e5}
-    # The whole Coulomb force in one element (Dahl's own model) at stiffnesses a half decade
-    # apart: the presliding distance F_c / k sets where the element's hysteresis falls, and
-    # the fit does not travel between them from a start at the wrong one (measured on a rig
-    # with three elements: at the rig's nominal parameters, phi 1 with k 2e5 left the
-    # windowed loss at 19 414, with k 4e5 at 5 997, and the probe's phi 0.3 at 35 229).
-    starts: ClassVar[tuple] = ({"phi": 1.0, "k_N_m": 1e5}, {"phi": 1.0, "k_N_m": 3e5}, {"phi": 1.0, "k_N_m": 1e6})
+    # The whole Coulomb force in one element (Dahl's own model) at the probe's stiffness times
+    # 1/2, 1, 2 and 4: the presliding distance F_c / k sets where the element's hysteresis
+    # falls, and the fit does not travel between basins from a start at the wrong one
+    # (measured on a rig with three elements, from the thesis values: phi 1 started at k 1e6
+    # fitted 8 118 at k 1.04e6, started at 4e5 fitted 4 441 at 4.1e5; at the rig's nominal
+    # parameters, k 2e5 left the windowed loss at 19 414, 4e5 at 5 997, the probe at 35 229).
+    starts: ClassVar[tuple] = tuple({"phi": 1.0, "k_N_m": 2e5 * f} for f in (0.5, 1.0, 2.0, 4.0))
     configurations: ClassVar[tuple] = ("cylinder_free", "cylinder_driven")
     regimes: ClassVar[tuple] = ("velocity reversal", "rest")
 

@@ -231,11 +231,11 @@ def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_ris
 
 
 def test_cold_start_screens_each_start_held_and_releases_the_best():
-    """``cold_start``: from a start of the nuisance parameters (here the thesis values, as the
-    nominal fit starts), each start of the effect is screened with its magnitude held, and the
-    best-screened one is released: a 0.03 V valve null offset, started at +0.02 V and at the
-    wrong-signed -0.02 V (measured: screened losses 3.8e5 and 2.2e6, released fit 975 at
-    0.0300 V)."""
+    """``cold_start``: from each start of the nuisance parameters (the thesis values, and the
+    same with a friction level moved), each start of the effect is screened with its magnitude
+    held, and the best-screened one is released: a 0.03 V valve null offset, started at
+    +0.02 V and at the wrong-signed -0.02 V (measured: screened losses 3.8e5 and 2.2e6,
+    released fit 975 at 0.0300 V)."""
     from kneeid import thesis_circuit
     from kneeid.diagnose import _Fitter, _problem, _theta_at, cold_start
     from kneeid.fit import _sigmas
@@ -250,17 +250,23 @@ def test_cold_start_screens_each_start_held_and_releases_the_best():
     tr = _Fitter(prob, rec, ids, _sigmas(rec, ids), 1.0)
     th_s = _theta_at(prob, {})
     lines = []
-    th, st, screen = cold_start(tr, prob, name, th_s, ({"offset_V": -0.02}, {"offset_V": 0.02}), 2, 6, None,
-                                log=lines.append)
-    assert [p["start"] for p in screen] == ["offset_V -0.02", "offset_V 0.02"]
+    th_far = th_s.copy()
+    i = prob.names.index("friction.positive.F_cf")
+    th_far[i] += 1.0                                          # another nuisance start
+    th, st, screen = cold_start(tr, prob, name, [("a", th_s), ("b", th_far)],
+                                ({"offset_V": -0.02}, {"offset_V": 0.02}), 2, 6, None, log=lines.append)
+    assert [p["start"] for p in screen] == ["a: offset_V -0.02", "a: offset_V 0.02", "b: offset_V -0.02",
+                                            "b: offset_V 0.02"]
     assert screen[1]["loss"] < 0.5 * screen[0]["loss"]
+    assert screen[3]["loss"] < 0.5 * screen[2]["loss"]
     assert any(s.startswith("    cold:") for s in lines)       # the released fit ran
     c = prob.param.unpack(th, prob.base)
     offset = next(e.values() for e in c.effects if e.name == name)["offset_V"]
     assert offset == pytest.approx(0.03, abs=0.002)
     assert tr.loss(th, st, (name,)) < 0.01 * screen[1]["loss"]
     # A start whose every solve fails is no start: nothing is released.
-    bad = cold_start(tr, prob, name, np.full_like(th_s, np.nan), ({"offset_V": 0.02},), 0, 1, None, log=lambda s: None)
+    bad = cold_start(tr, prob, name, [("nan", np.full_like(th_s, np.nan))], ({"offset_V": 0.02},), 0, 1, None,
+                     log=lambda s: None)
     assert bad[0] is None and len(bad[2]) == 1
 
 

@@ -4,7 +4,8 @@ effects of :mod:`kneeid.effects`, model the best, and accept only what held-out 
 Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
 
 1. **Nominal fit** -- the thesis model plus sensor offsets (a nuisance of every model), fitted
-   by :class:`kneeid.fit.SparseLM` to the training tests (multiple shooting, 1 s windows).
+   by :class:`kneeid.fit.SparseLM` to the training tests (multiple shooting, 1 s windows),
+   from the free-rod tests' friction map and from the prior values; the better fit is kept.
 2. **Mismatch** -- whole-test simulations; residuals in sliding windows scored against the
    noise level estimated from the data (:func:`kneeid.fit.noise_level`); each located window
    labelled with its operating regime (:func:`regime`).
@@ -734,7 +735,10 @@ def _schur_scores(A, g, nuis, blocks, nonneg, rcond: float = 1e-10):
 def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candidates, log=print,
                      hold_tables: bool = True) -> list[dict]:
     """Gauss-Newton (score) statistic of every candidate, from one Jacobian pass at the
-    candidates' probe magnitudes and the residuals of the nominal fit (see the module doc)."""
+    candidates' probe magnitudes and the residuals of the nominal fit (see the module doc);
+    no candidates, no ranking."""
+    if not candidates:
+        return []
     probe = {n: LIBRARY[n].probe for n in candidates}
     theta_probe = _theta_at(prob, probe)
     theta_probe[prob.effect_slices["sensor_offsets"]] = np.asarray(theta_nom)[prob.effect_slices["sensor_offsets"]]
@@ -961,6 +965,19 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         log(f"  resumed the nominal fit from {saved}")
     else:
         th_n, states, hist, it, conv = nom_train.run(_theta_at(nom_prob, {}), {}, (), max_steps, log)
+        th_p = np.array(nom_prob.param.pack(_all_candidates(prior_circuit, [])))
+        if not np.allclose(th_p, _theta_at(nom_prob, {})):
+            # The friction map is a start, not a finding: an effect the nominal model lacks
+            # bends it (measured on a clean rig, null_b: from the map the nominal fit stopped
+            # at 3 628, while the nominal model re-fitted from a fit started at the thesis
+            # values reached 2 458, held out 1 053 against 2 262). So the nominal model is
+            # fitted from the prior values too, and the better fit kept.
+            log("  and from the prior values, before the friction map")
+            th_2, st_2, _, it_2, conv_2 = nom_train.run(th_p, {}, (), max_steps, log)
+            L_map, L_prior = nom_train.loss(th_n, states), nom_train.loss(th_2, st_2)
+            log(f"  nominal fit from the friction map {L_map:.1f}, from the prior values {L_prior:.1f}")
+            if L_prior < L_map:
+                th_n, states, it, conv = th_2, st_2, it_2, conv_2
         if saved is not None:  # kept: a rerun (or a crash after this point) does not refit
             tmp = saved.with_name("nominal.tmp.npz")
             np.savez(tmp, theta=th_n, names=np.asarray(nom_prob.names), iterations=it, converged=conv,

@@ -270,6 +270,12 @@ def test_cold_start_screens_each_start_held_and_releases_the_best():
     assert bad[0] is None and len(bad[2]) == 1
 
 
+def test_no_candidates_no_ranking():
+    from kneeid.diagnose import score_candidates
+
+    assert score_candidates(None, None, np.zeros(3), {}, []) == []
+
+
 def test_pair_starts_combine_the_members_fits_by_name():
     from types import SimpleNamespace
 

@@ -958,6 +958,11 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     nom_train = _Fitter(nom_prob, rec, train, sigmas, window)
     log("step 1: nominal fit (thesis model + sensor offsets)")
     saved = out / "nominal.npz" if out is not None else None
+    # Where the nominal fit starts, and the values it was made from (before the map).
+    theta_starts = [("nominal start", _theta_at(nom_prob, {}))]
+    th_prior = np.array(nom_prob.param.pack(_all_candidates(prior_circuit, [])))
+    if not np.allclose(th_prior, theta_starts[0][1]):
+        theta_starts.append(("prior values", th_prior))
     if saved is not None and saved.exists() and list(np.load(saved)["names"]) == nom_prob.names:
         z = np.load(saved)
         th_n, it, conv = np.asarray(z["theta"]), int(z["iterations"]), bool(z["converged"])
@@ -965,15 +970,14 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         log(f"  resumed the nominal fit from {saved}")
     else:
         th_n, states, hist, it, conv = nom_train.run(_theta_at(nom_prob, {}), {}, (), max_steps, log)
-        th_p = np.array(nom_prob.param.pack(_all_candidates(prior_circuit, [])))
-        if not np.allclose(th_p, _theta_at(nom_prob, {})):
+        if len(theta_starts) > 1:
             # The friction map is a start, not a finding: an effect the nominal model lacks
             # bends it (measured on a clean rig, null_b: from the map the nominal fit stopped
             # at 3 628, while the nominal model re-fitted from a fit started at the thesis
             # values reached 2 458, held out 1 053 against 2 262). So the nominal model is
             # fitted from the prior values too, and the better fit kept.
             log("  and from the prior values, before the friction map")
-            th_2, st_2, _, it_2, conv_2 = nom_train.run(th_p, {}, (), max_steps, log)
+            th_2, st_2, _, it_2, conv_2 = nom_train.run(th_prior, {}, (), max_steps, log)
             L_map, L_prior = nom_train.loss(th_n, states), nom_train.loss(th_2, st_2)
             log(f"  nominal fit from the friction map {L_map:.1f}, from the prior values {L_prior:.1f}")
             if L_prior < L_map:
@@ -983,11 +987,6 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             np.savez(tmp, theta=th_n, names=np.asarray(nom_prob.names), iterations=it, converged=conv,
                      state_names=np.asarray(list(states)), state_values=np.asarray(list(states.values())))
             tmp.replace(saved)
-    # Where the nominal fit started, and the values it was made from (cold_start).
-    theta_starts = [("nominal start", _theta_at(nom_prob, {}))]
-    th_prior = np.array(nom_prob.param.pack(_all_candidates(prior_circuit, [])))
-    if not np.allclose(th_prior, theta_starts[0][1]):
-        theta_starts.append(("prior values", th_prior))
     nominal = nom_prob.param.unpack(jnp.asarray(th_n), nom_prob.base)
     prob = _problem(nominal, candidates)
     theta_nom = _theta_at(prob, {})

@@ -9,11 +9,13 @@ same run. Writes ``benchmarks/results/report.json`` and ``report.md``.
 * gradient  -- value-and-gradient of the full loss (reverse mode) over the loss alone.
 * batching  -- per-test cost of N tests in one vmapped call against N single calls.
 * rtf       -- real-time factor of simulating each configuration.
+* loops     -- the solver's while loop compiled whole (what the entry points set up) against
+               XLA's default kernel sequence: simulations and a fit's normal equations.
 * lockstep  -- the fit's window Jacobians in one vmapped batch against cost-sorted chunks.
 * devices   -- the same Jacobians on one host CPU device against one per core.
 * coldstart -- JIT compile time against run time; persistent compilation cache across processes.
 
-    python benchmarks/run.py [--only scipy gradient batching rtf lockstep devices coldstart] [--quick]
+    python benchmarks/run.py [--only scipy gradient batching rtf loops lockstep devices coldstart] [--quick]
 """
 
 import argparse
@@ -432,12 +434,73 @@ def bench_coldstart():
     return out
 
 
+_LOOPS = """
+import json, sys, time
+import jax
+jax.config.update("jax_enable_x64", True)
+from kneeid.batch import use_cpu_cores
+use_cpu_cores(1, whole_loops=sys.argv[1] == "whole")
+import numpy as np
+from kneeid import make_inputs, thesis_circuit
+from kneeid.protocols import command, dynamic_protocols
+from kneeid.fit import FIT_SETTINGS, Parametrisation, SparseLM, _sigmas, make_windows
+from kneeid.recording import read_recording
+c = thesis_circuit()
+protos = {p.test_id: p for p in dynamic_protocols()}
+out = {}
+def timed(f, n):
+    t0 = time.perf_counter(); jax.block_until_ready(f()); first = time.perf_counter() - t0
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter(); jax.block_until_ready(f()); ts.append(time.perf_counter() - t0)
+    return first, float(np.median(ts))
+for conf, pid in (("vessel", "vessel_sine_2Hz"), ("cylinder_fixed", "fixed_rod_sine_2Hz"), ("cylinder_free", "free_rod_sine_2Hz")):
+    p = protos[pid]
+    t = np.arange(0, p.duration, 1e-3); th = np.arange(0, p.duration, 1e-2)
+    inp = make_inputs(t, command(p.signal, th), th, np.full(t.shape, 7e5), initial=p.initial, channel=0, volume=4e-4)
+    f = jax.jit(lambda i, conf=conf: c.simulate(conf, i).signals)
+    first, run = timed(lambda: f(inp), 25)
+    out[conf] = {"first_call_s": first, "run_s": run, "real_time_factor": p.duration / run}
+rec = read_recording(sys.argv[2])
+ids = [t for t in rec.tests if rec.tests[t].configuration == "vessel"][:8]
+param = Parametrisation(c, ("valve.A_eff", "valve.b", "valve.beta"))
+lm = SparseLM(param, c, make_windows(rec, ids, None, 100.0), _sigmas(rec, ids), FIT_SETTINGS, window_states=False,
+              table_prior=None, huber=None)
+th = param.pack(c)
+first, run = timed(lambda: lm.normal_equations(th), 3)
+out["normal equations, vessel, 8 tests"] = {"first_call_s": first, "run_s": run}
+print(json.dumps(out))
+"""
+
+
+def bench_loops():
+    """The same simulations and normal equations with the solver's while loop compiled as one
+    function (``kneeid.batch.use_cpu_cores``, what every entry point sets up) and as XLA's
+    default sequence of separately dispatched kernels, each in its own single-device process."""
+    res = {}
+    for mode in ("whole", "kernels"):
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        if mode == "kernels":
+            env["XLA_FLAGS"] = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
+        p = subprocess.run([sys.executable, "-c", _LOOPS, mode, str(DATA)], capture_output=True, text=True, env=env,
+                           timeout=1800)
+        if p.returncode:
+            raise RuntimeError(p.stderr[-2000:])
+        res[mode] = json.loads(p.stdout.splitlines()[-1])
+    return {k: {"whole_loops": res["whole"][k], "kernel_sequence": res["kernels"][k],
+                "run_speedup": res["kernels"][k]["run_s"] / res["whole"][k]["run_s"],
+                "first_call_ratio": res["whole"][k]["first_call_s"] / res["kernels"][k]["first_call_s"]}
+            for k in res["whole"]}
+
+
 def markdown(rep):
     L = ["# kneeid benchmarks", "", f"Machine: {rep['machine']}; {rep['date']}.", ""]
     if rep.get("dates"):
         devs = rep.get("section_devices", {})
-        L += ["Sections measured: " + ", ".join(f"{k} {v}" + (f" ({devs[k]} CPU devices)" if k in devs else "")
-                                               for k, v in rep["dates"].items()) + ".", "",
+        whole = {k for k, f in rep.get("section_xla_flags", {}).items() if "small_while_loop" in f}
+        notes = {k: ([f"{devs[k]} CPU devices"] if k in devs else []) + ["whole loops" if k in whole else "kernel sequence"]
+                 for k in rep["dates"]}
+        L += ["Sections measured: " + ", ".join(f"{k} {v} ({', '.join(notes[k])})" for k, v in rep["dates"].items()) + ".", "",
               "The rtf and batching sections are meant for one device (`XLA_FLAGS=--xla_force_host_platform_device_count=1 "
               "python benchmarks/run.py --only rtf batching`): with two host devices configured the same single-device "
               "calls ran ~30 % slower here (vessel RTF 108 against 153).", ""]
@@ -477,6 +540,19 @@ def markdown(rep):
             b = (f"{v['batch']} | {v['batched_run_s']:.3f} | {v['batched_real_time_factor']:.0f}" if "batch" in v else " | | ")
             L.append(f"| {k} | {v['simulated_s']:.1f} | {v.get('steps', '')} | {v['run_s']:.4f} | {v['real_time_factor']:.0f} | {b} |")
         L.append("")
+    if "loops" in rep:
+        L += ["## Whole loops against XLA's kernel sequence", "",
+              "`kneeid.batch.use_cpu_cores` (every entry point) has XLA's CPU backend compile each while loop, the "
+              "solver's among them, as one function; by default XLA runs a loop body over its size threshold as a "
+              "sequence of separately dispatched kernels. Each mode in its own single-device process.", "",
+              "| case | run, whole loops (s) | run, kernel sequence (s) | speed-up | RTF, whole / kernels | first call (compile + run), whole / kernels (s) |",
+              "|---|---|---|---|---|---|"]
+        for k, v in rep["loops"].items():
+            w, q = v["whole_loops"], v["kernel_sequence"]
+            rtf = f"{w['real_time_factor']:.0f} / {q['real_time_factor']:.0f}" if "real_time_factor" in w else ""
+            L.append(f"| {k} | {w['run_s']:.4f} | {q['run_s']:.4f} | {v['run_speedup']:.2f}x | {rtf} | "
+                     f"{w['first_call_s']:.1f} / {q['first_call_s']:.1f} |")
+        L.append("")
     if "lockstep" in rep:
         L += ["## Lockstep: one batch against cost-sorted chunks", "",
               "The fit's 1 s windows of the bundled training tests, thesis circuit: loss and normal equations "
@@ -510,7 +586,7 @@ def markdown(rep):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="*", default=["rtf", "gradient", "batching", "lockstep", "devices", "coldstart", "scipy"])
+    ap.add_argument("--only", nargs="*", default=["rtf", "loops", "gradient", "batching", "lockstep", "devices", "coldstart", "scipy"])
     ap.add_argument("--quick", action="store_true", help="smaller problems (for a smoke test)")
     ap.add_argument("--scipy-budget", type=float, default=1200.0, help="seconds the SciPy reference may run")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
@@ -523,13 +599,14 @@ def main():
     rep = json.loads(prev.read_text()) if prev.exists() else {}
     rep.update({"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, jax {jax.__version__}, "
                            f"{jax.devices()[0].platform}", "date": time.strftime("%Y-%m-%d %H:%M")})
-    fns = {"rtf": lambda: bench_rtf(16 if a.quick else 64), "gradient": bench_gradient, "batching": lambda: bench_batching(a.quick),
+    fns = {"rtf": lambda: bench_rtf(16 if a.quick else 64), "loops": bench_loops, "gradient": bench_gradient, "batching": lambda: bench_batching(a.quick),
            "lockstep": bench_lockstep, "devices": bench_devices, "coldstart": bench_coldstart, "scipy": lambda: bench_scipy(a.quick, a.scipy_budget)}
     for k in a.only:
         print(f"benchmark {k} ...", flush=True)
         rep[k] = fns[k]()
         rep.setdefault("dates", {})[k] = time.strftime("%Y-%m-%d %H:%M")
         rep.setdefault("section_devices", {})[k] = jax.local_device_count()
+        rep.setdefault("section_xla_flags", {})[k] = os.environ.get("XLA_FLAGS", "")
         print(json.dumps(rep[k], indent=1), flush=True)
         out.mkdir(parents=True, exist_ok=True)  # written after every section: partial results are kept
         for name, text in (("report.json", json.dumps(rep, indent=1)), ("report.md", markdown(rep))):

@@ -133,15 +133,37 @@ def shard(batch, devices=None):
     return jax.device_put(batch, sharding), n
 
 
-def use_cpu_cores(n: int | None = None) -> None:
-    """Ask JAX for ``n`` host CPU devices (default: one per core this process may run on),
-    to be called at an entry point before JAX starts its backend (as float64 is): XLA runs one
-    CPU device's computation on one thread, and :func:`over_devices` splits the batches across
-    the devices. A host device count already in ``XLA_FLAGS`` wins; once the backend has
-    started the count stays what it was."""
+#: XLA's CPU backend runs a while loop whose body its cost analysis finds small as one
+#: compiled function, and any other as a sequence of separately dispatched kernels (its
+#: "thunks"), at a fixed cost per kernel per iteration. diffrax's solve is one such loop, and
+#: its body is over the threshold: the vessel's 2 Hz sine took 13.6 ms for its 806 steps, a
+#: trivial ODE 2.6 ms. With every loop compiled whole, 10.6 ms against 50.0 ms on the same
+#: loaded machine, the normal equations of a fit 1.5-2.2x faster, their compilation up to
+#: 1.5x slower (benchmarks/run.py, section rtf; kneeid 2026-12-17).
+_WHOLE_LOOPS = "xla_cpu_small_while_loop_byte_threshold=1000000000000"
+
+
+def use_cpu_cores(n: int | None = None, whole_loops: bool = True) -> None:
+    """Set up JAX's CPU backend for kneeid's work, to be called at an entry point before JAX
+    starts its backend (as float64 is):
+
+    * ``n`` host CPU devices (default: one per core this process may run on): XLA runs one
+      CPU device's computation on one thread, and :func:`over_devices` splits the batches
+      across the devices. A host device count already in ``XLA_FLAGS`` wins.
+    * ``whole_loops``: every while loop compiled as one function (see ``_WHOLE_LOOPS``),
+      unless ``XLA_FLAGS`` sets ``xla_backend_extra_options`` already.
+
+    Once the backend has started neither changes."""
     import os
 
-    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if whole_loops and "xla_backend_extra_options" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_extra_options={_WHOLE_LOOPS}".strip()
+    if "xla_force_host_platform_device_count" in flags:
         return
     try:
         jax.config.update("jax_num_cpu_devices", max(1, n or len(os.sched_getaffinity(0))))

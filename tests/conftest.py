@@ -6,10 +6,13 @@ import jax
 import numpy as np
 import pytest
 
+from kneeid.batch import use_cpu_cores  # noqa: E402
+
 jax.config.update("jax_enable_x64", True)
-# Two host CPU devices, as the CLI uses on this 2-core machine (one per core): the fits' and
-# simulations' batches then run split across devices (kneeid.batch.over_devices).
-jax.config.update("jax_num_cpu_devices", 2)
+# The CPU backend as the entry points set it up, with two host devices as the CLI uses on this
+# 2-core machine (one per core): the fits' and simulations' batches then run split across
+# devices (kneeid.batch.over_devices), and while loops are compiled whole.
+use_cpu_cores(2)
 
 REAL_DATA = Path(__file__).resolve().parents[2] / "shared" / "real-data" / "zillen-seal-friction"
 

@@ -66,3 +66,57 @@ def test_over_devices_splits_an_odd_batch_and_matches_one_device():
     np.testing.assert_allclose(np.asarray(two["y"]), np.asarray(one["y"]), rtol=0, atol=1e-15)
     np.testing.assert_allclose(np.asarray(two["n"]), np.arange(5) * 9.0 + 3.0, rtol=1e-15)
     assert (3, 3) in seen  # 5 members padded to 6, three per device
+
+
+FREE_ROD = textwrap.dedent("""
+    import sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from kneeid import make_inputs, thesis_circuit
+    t = np.arange(0, 1.5, 1e-3); th = np.arange(0, 1.5, 1e-2)
+    inp = make_inputs(t, 5 + 1.5 * np.sin(4 * np.pi * th), th, np.full(t.shape, 7e5), initial=(3e5, 3e5, 0.08))
+    c = thesis_circuit()
+    run = jax.jit(lambda i: c.simulate("cylinder_free", i).signals).lower(inp).compile()
+    sig = run(inp)
+    np.save(sys.argv[1], np.stack([np.asarray(sig[k]) for k in ("p_A", "p_B", "x", "v")]))
+    hlo = run.as_text()
+    print("entry while loops", hlo[hlo.index("ENTRY"):].count(" while("))
+""")
+
+
+def test_whole_loops_are_compiled_whole_and_simulate_as_the_kernel_sequence(tmp_path):
+    """use_cpu_cores (tests/conftest.py, the entry points) has XLA compile the solver's while
+    loop as one function: no while instruction is left in the compiled entry computation. The
+    free rod's 1.5 s sine then simulates as with the loop run kernel by kernel (a subprocess
+    with the option off) to solver rounding: pressures within 1 Pa, position within 1 um (here
+    they were identical to the last bit)."""
+    import re
+
+    import jax
+    import numpy as np
+
+    from kneeid import make_inputs, thesis_circuit
+
+    c = thesis_circuit()
+    t = np.arange(0, 0.2, 1e-3)
+    inp = make_inputs(t, np.full(20, 6.0), t[::10], np.full(t.shape, 7e5), initial=(2e5, 1e5, 0.0), volume=4e-4)
+    hlo = jax.jit(lambda i: c.simulate("vessel", i).signals["p_vessel"]).lower(inp).compile().as_text()
+    entry = hlo[hlo.index("ENTRY"):]
+    assert not re.search(r" while\(", entry) and 'xla_cpu_small_call="true"' in entry
+
+    whole, kernels = tmp_path / "whole.npy", tmp_path / "kernels.npy"
+    loops = []
+    for path, flags in ((whole, None), (kernels, "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0")):
+        env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+        env.pop("XLA_FLAGS", None)
+        script = FREE_ROD if flags else "from kneeid.batch import use_cpu_cores; use_cpu_cores(1)\n" + FREE_ROD
+        if flags:
+            env["XLA_FLAGS"] = flags
+        p = subprocess.run([sys.executable, "-c", script, str(path)], capture_output=True, text=True, env=env, timeout=600)
+        assert p.returncode == 0, p.stderr[-2000:]
+        loops.append(int(p.stdout.split()[-1]))
+    assert loops[0] == 0 and loops[1] >= 1
+    a, b = np.load(whole), np.load(kernels)
+    assert np.ptp(a[2]) > 0.02  # the rod moved
+    assert np.max(np.abs(a[:2] - b[:2])) < 1.0 and np.max(np.abs(a[2] - b[2])) < 1e-6

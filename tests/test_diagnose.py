@@ -435,10 +435,12 @@ def test_heldout_prediction_refits_what_the_fitted_tests_leave_undetermined():
     unvisited node and positive on the offset; a held-out prediction with it as prior
     re-estimates a wrong value of the unvisited node (the loss of the plain prediction,
     parameters held, rises many times more) and holds a wrong offset to what the fitted tests
-    know of it: with q = 1/2 d^2 H the fitted tests' and p the held test's own quadratic form
-    (the rise of the plain prediction), the predictive loss rises by q p / (q + p), the
-    minimum over the offset of the two quadratics (measured: q 4.5, p 3.34, rise 1.882
-    against 1.917; base 120.5, the wrong node: plain 6 619, predictive 120.1)."""
+    know of it: with q = 1/2 d^2 H the fitted tests' quadratic form and p(x) = g x + 1/2 h x^2
+    the held test's own (the rise of the plain prediction at x = +-d), the predictive loss
+    rises by q p(d) / (q + 1/2 h d^2), the minimum over the offset of the two (measured: q 4.5,
+    p(d) 2.596, p(-d) 1.543, rise 1.778 against 1.778; the form without the held test's
+    gradient, q p / (q + p), predicted 1.646 here, and 1.917 for a rise of 1.882 on an earlier
+    machine)."""
     from kneeid import thesis_circuit
     from kneeid.diagnose import _Fitter, _problem, _theta_at, posterior_precision
     from kneeid.fit import _sigmas
@@ -469,9 +471,16 @@ def test_heldout_prediction_refits_what_the_fitted_tests_leave_undetermined():
     vol[k_vol] += d
     q = 0.5 * d * d * H[k_vol, k_vol]
     rise = fh.heldout_loss(vol, prior=H) - base
-    p = fh.heldout_loss(vol) - fh.heldout_loss(th)   # 1/2 d^2 H_held: what the held test knows
-    assert p > 0.1 * q
-    assert rise == pytest.approx(q * p / (q + p), rel=0.05)
+    # What the held test knows of the offset, p(x) = g x + 1/2 h x^2 about the fit (not the
+    # held test's own optimum: its gradient g need not vanish there), from x = +d and -d.
+    at = fh.heldout_loss(th)
+    p_plus = fh.heldout_loss(vol) - at
+    vol[k_vol] -= 2.0 * d
+    p_minus = fh.heldout_loss(vol) - at
+    p_h = 0.5 * (p_plus + p_minus)                    # 1/2 h d^2
+    assert p_h > 0.1 * q
+    # min over y of p(y) + 1/2 H (y - d)^2, less the same at d = 0: q p(d) / (q + 1/2 h d^2).
+    assert rise == pytest.approx(q * p_plus / (q + p_h), rel=0.02)
 
 
 def test_leave_one_test_out_prediction_matches_the_refit_without_the_test():

@@ -137,9 +137,9 @@ def shard(batch, devices=None):
 #: compiled function, and any other as a sequence of separately dispatched kernels (its
 #: "thunks"), at a fixed cost per kernel per iteration. diffrax's solve is one such loop, and
 #: its body is over the threshold: the vessel's 2 Hz sine took 13.6 ms for its 806 steps, a
-#: trivial ODE 2.6 ms. With every loop compiled whole, 10.6 ms against 50.0 ms on the same
-#: loaded machine, the normal equations of a fit 1.5-2.2x faster, their compilation up to
-#: 1.5x slower (benchmarks/run.py, section rtf; kneeid 2026-12-17).
+#: trivial ODE 2.6 ms. With every loop compiled whole, 10.6 ms against 50.0 ms in one run on
+#: a loaded machine, the normal equations of a fit 1.5-3.2x faster, their compilation between
+#: 0.87x and 1.5x the time (benchmarks/run.py, sections rtf and loops, 2026-12-17).
 _WHOLE_LOOPS = "xla_cpu_small_while_loop_byte_threshold=1000000000000"
 
 

@@ -969,7 +969,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         states = dict(zip([str(k) for k in z["state_names"]], z["state_values"].tolist()))
         log(f"  resumed the nominal fit from {saved}")
     else:
-        th_n, states, hist, it, conv = nom_train.run(_theta_at(nom_prob, {}), {}, (), max_steps, log)
+        th_n, states, hist, it, conv = nom_train.run(theta_starts[0][1], {}, (), max_steps, log)
         if len(theta_starts) > 1:
             # The friction map is a start, not a finding: an effect the nominal model lacks
             # bends it (measured on a clean rig, null_b: from the map the nominal fit stopped

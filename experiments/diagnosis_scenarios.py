@@ -95,6 +95,8 @@ def recovered_vs_truth(effects: dict, finding: dict):
     if name == "sensor_delay":
         k = ("p_vessel", "p_A", "p_B", "x", "F").index(truth["signal"])
         return truth["delay_s"], p["delay_s"][k]
+    if name == "presliding":                               # initial stiffness: sum k_i (the w_i sum to 1) vs phi k
+        return float(np.sum(truth["k_N_m"])), p["phi"] * p["k_N_m"]
     if name == "heat_transfer":
         return 1.0 / truth["tau_th_s"], p["h_1_s"]
     return None

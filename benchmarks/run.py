@@ -280,15 +280,21 @@ def bench_batching(quick=False):
     rng = np.random.default_rng(0)
     single = jax.jit(lambda c, i: truth.simulate("vessel", i).signals["p_vessel"])
     vm = jax.jit(jax.vmap(lambda i: truth.simulate("vessel", i).signals["p_vessel"]))
+    steps_of = jax.jit(jax.vmap(lambda i: truth.simulate("vessel", i).num_steps))
     rows = []
     for n in ((1, 4, 16, 64) if quick else (1, 4, 16, 64, 256)):
         ins = [make_inputs(t, command({**proto.signal, "amplitude": float(a)}, th), th, np.full(t.shape, 7e5),
                            initial=(float(p0), P_ATM, 0.0), channel=0, volume=4e-4)
                for a, p0 in zip(rng.uniform(1.0, 3.0, n), rng.uniform(1.5e5, 6e5, n))]
         batch, _ = stack(ins)
-        t_b = _timeit(lambda: jax.block_until_ready(vm(batch)), repeats=2)
-        t_s = _timeit(lambda: [jax.block_until_ready(single(truth, i)) for i in ins], repeats=2)
-        rows.append({"N": n, "batched_per_test_s": t_b / n, "single_per_test_s": t_s / n, "ratio_batched_over_single": t_b / t_s})
+        # Calls of a millisecond: the median of 9, so that one descheduled call does not set it.
+        t_b = _timeit(lambda: jax.block_until_ready(vm(batch)), repeats=9)
+        t_s = _timeit(lambda: [jax.block_until_ready(single(truth, i)) for i in ins], repeats=9)
+        # A vmapped adaptive solve steps every member until the slowest is done: the batch
+        # pays n * max(steps) against the single calls' sum(steps).
+        steps = np.asarray(steps_of(batch))
+        rows.append({"N": n, "batched_per_test_s": t_b / n, "single_per_test_s": t_s / n, "ratio_batched_over_single": t_b / t_s,
+                     "steps_max_over_mean": float(steps.max() / steps.mean())})
     return {"rows": rows, "test": "vessel, 1 s of the 2 Hz sine, random amplitude and start", "target": "ratio <= 1"}
 
 
@@ -408,29 +414,41 @@ def bench_devices():
 _COLD = """
 import time, jax
 jax.config.update("jax_enable_x64", True)
-t0 = time.perf_counter()
 import numpy as np
 from kneeid import make_inputs, thesis_circuit
 c = thesis_circuit()
 t = np.arange(0, 2.0, 1e-3); th = np.arange(0, 2.0, 1e-2)
 inp = make_inputs(t, 5 + 2.5 * np.sin(4 * np.pi * th), th, np.full(t.shape, 7e5), initial=(2e5, 1e5, 0.0), volume=4e-4)
 f = jax.jit(lambda i: c.simulate("vessel", i))
-t1 = time.perf_counter(); jax.block_until_ready(f(inp).signals); first = time.perf_counter() - t1
-t1 = time.perf_counter(); jax.block_until_ready(f(inp).signals); second = time.perf_counter() - t1
-print(first, second)
+t0 = time.perf_counter(); lowered = f.lower(inp)
+t1 = time.perf_counter(); compiled = lowered.compile()
+t2 = time.perf_counter(); jax.block_until_ready(compiled(inp).signals)
+t3 = time.perf_counter(); jax.block_until_ready(compiled(inp).signals); t4 = time.perf_counter()
+print(t1 - t0, t2 - t1, t3 - t2, t4 - t3)
 """
 
 
 def bench_coldstart():
+    """Tracing, compilation and runs of one vessel simulation in fresh processes, without and
+    with JAX's persistent compilation cache. diffrax's input checks (``eqx.error_if``: t0 < t1,
+    save times inside [t0, t1]) are host callbacks at equinox's default ``EQX_ON_ERROR=raise``,
+    and JAX does not cache a computation with host callbacks; with ``EQX_ON_ERROR=nan`` the
+    checks are values and the cache stores it."""
     out = {}
-    with tempfile.TemporaryDirectory() as cache:
-        for label, env in (("no cache", {}), ("persistent cache, first process", {"JAX_COMPILATION_CACHE_DIR": cache}),
-                           ("persistent cache, second process", {"JAX_COMPILATION_CACHE_DIR": cache})):
+    with tempfile.TemporaryDirectory() as cache, tempfile.TemporaryDirectory() as cache_nan:
+        cases = (("no cache", {}),
+                 ("persistent cache, first process", {"JAX_COMPILATION_CACHE_DIR": cache}),
+                 ("persistent cache, second process", {"JAX_COMPILATION_CACHE_DIR": cache}),
+                 ("persistent cache + EQX_ON_ERROR=nan, first process", {"JAX_COMPILATION_CACHE_DIR": cache_nan, "EQX_ON_ERROR": "nan"}),
+                 ("persistent cache + EQX_ON_ERROR=nan, second process", {"JAX_COMPILATION_CACHE_DIR": cache_nan, "EQX_ON_ERROR": "nan"}))
+        for label, env in cases:
             e = {**os.environ, **env, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
                  "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
             p = subprocess.run([sys.executable, "-c", _COLD], capture_output=True, text=True, env=e, timeout=600)
-            first, second = map(float, p.stdout.split())
-            out[label] = {"compile_plus_first_run_s": first, "run_s": second, "ratio": first / second}
+            trace, comp, first, second = map(float, p.stdout.split())
+            out[label] = {"trace_lower_s": trace, "compile_s": comp, "first_run_s": first,
+                          "compile_plus_first_run_s": trace + comp + first, "run_s": second,
+                          "ratio": (trace + comp + first) / second}
     return out
 
 
@@ -528,9 +546,10 @@ def markdown(rep):
             L.append(f"| {k} | {v['parameters']} | {v['loss_s']:.3f} | {v['value_and_grad_s']:.3f} | {v['ratio']:.2f} | {sens} | <= 5 |")
         L.append("")
     if "batching" in rep:
-        L += ["## Batching", "", f"{rep['batching']['test']}.", "", "| N | batched per test (ms) | single per test (ms) | ratio (target <= 1) |", "|---|---|---|---|"]
+        L += ["## Batching", "", f"{rep['batching']['test']}.", "", "| N | batched per test (ms) | single per test (ms) | ratio (target <= 1) | steps max / mean |", "|---|---|---|---|---|"]
         for r in rep["batching"]["rows"]:
-            L.append(f"| {r['N']} | {1e3 * r['batched_per_test_s']:.2f} | {1e3 * r['single_per_test_s']:.2f} | {r['ratio_batched_over_single']:.2f} |")
+            lock = f"{r['steps_max_over_mean']:.2f}" if "steps_max_over_mean" in r else ""
+            L.append(f"| {r['N']} | {1e3 * r['batched_per_test_s']:.2f} | {1e3 * r['single_per_test_s']:.2f} | {r['ratio_batched_over_single']:.2f} | {lock} |")
         L.append("")
     if "rtf" in rep:
         L += ["## Real-time factor", "", "One test per call, and N variants of it in one vmapped call (simulated seconds per wall second).", "",
@@ -577,9 +596,14 @@ def markdown(rep):
                      f"{v['all_devices_jacobians_s']:.2f} | {v['speedup']:.2f}x | {v.get('max_relative_difference', float('nan')):.1e} |")
         L.append("")
     if "coldstart" in rep:
-        L += ["## Cold start", "", "| case | compile + first run (s) | run (s) | ratio |", "|---|---|---|---|"]
+        L += ["## Cold start", "", "One vessel simulation (2 s) in a fresh process. JAX's persistent cache stores no "
+              "computation with host callbacks, which diffrax's input checks are at equinox's default "
+              "`EQX_ON_ERROR=raise`; with `EQX_ON_ERROR=nan` they are values and the compiled simulation is cached. "
+              "Tracing (Python) is never cached.", "",
+              "| case | trace + lower (s) | compile (s) | compile + first run, all (s) | run (s) | ratio |", "|---|---|---|---|---|---|"]
         for k, v in rep["coldstart"].items():
-            L.append(f"| {k} | {v['compile_plus_first_run_s']:.2f} | {v['run_s']:.4f} | {v['ratio']:.0f} |")
+            tr = f"{v['trace_lower_s']:.2f} | {v['compile_s']:.2f}" if "compile_s" in v else " | "
+            L.append(f"| {k} | {tr} | {v['compile_plus_first_run_s']:.2f} | {v['run_s']:.4f} | {v['ratio']:.0f} |")
         L.append("")
     return "\n".join(L) + "\n"
 

@@ -136,9 +136,9 @@ def main():
         acc = sorted((f for f in rep["findings"] if f["accepted"] and f["effect"] != "none"),
                      key=lambda f: order.index(f["effect"]) if f["effect"] in order else len(order))
         imp = (acc[0] if acc else top).get("improvement", {})
-        # Top-1: the effect the diagnosis names (the first of its conclusion); the best-scored
-        # candidate where it names none.
-        named = acc[0]["effect"] if acc else top["effect"]
+        # Top-1: the effect the diagnosis names (the first of its conclusion), "none" where it
+        # names none; the best-scored candidate is reported beside it and not counted.
+        named = acc[0]["effect"] if acc else "none"
         row = {"effects": effects, "seed": seed, "top1": named, "top1_by_score": top["effect"],
                "conclusion": rep["conclusion"],
                "truth": "+".join(sorted(effects)) or "none", "seconds": time.time() - t0, "improvement": imp}
@@ -167,17 +167,20 @@ def main():
 
 
 def _table(summary):
-    lines = ["| scenario | truth | top-1 (named) | best score | conclusion | held-out MAE before -> after | gap closed "
-             "| magnitude truth / recovered |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| scenario | truth | top-1 (named) | best score | conclusion | held-out MAE before -> after "
+             "| nominal / noise MAE | gap closed | magnitude truth / recovered | seconds |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in summary.values():  # rows written before top-1 was what the diagnosis names
+        r["top1"] = r["conclusion"].split("+")[0]
     for name, r in summary.items():
         imp = r.get("improvement") or {}
         mae = (f"{imp['signal']} {imp['heldout_mae_before']:.4g} -> {imp['heldout_mae_after']:.4g}" if imp else "")
         gap = f"{100 * r['gap_closed']:.0f} %" if r.get("gap_closed") is not None else ""
         mv = r.get("magnitude_truth_recovered")
         mv = f"{mv[0]:.3g} / {mv[1]:.3g}" if mv else ""
+        ratio = f"{r['nominal_over_noise']:.2f}" if r.get("nominal_over_noise") is not None else ""
         lines.append(f"| {name} | {r['truth']} | {r['top1']} | {r.get('top1_by_score', r['top1'])} | {r['conclusion']} "
-                     f"| {mae} | {gap} | {mv} |")
+                     f"| {mae} | {ratio} | {gap} | {mv} | {r['seconds']:.0f} |")
     ok1 = sum(1 for r in summary.values() if r["truth"] != "none" and r["top1"] in r["truth"].split("+"))
     n1 = sum(1 for r in summary.values() if r["truth"] != "none")
     nulls = [r for r in summary.values() if r["truth"] == "none"]

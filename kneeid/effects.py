@@ -365,6 +365,12 @@ class ValveNullOffset(AbstractEffect):
     parameters: ClassVar[dict] = {"offset_V": ("affine0", 0.1)}
     null: ClassVar[dict] = {"offset_V": 0.0}
     probe: ClassVar[dict] = {"offset_V": 0.02}
+    # Offsets of either sign over a decade, beside the probe: the tables' entries near the
+    # neutral command absorb part of an offset, and a fit released from one magnitude stays
+    # in its basin (measured on a rig with a 0.01 V offset, from the probe's 0.02 V: stopped
+    # at 0.0188 V, loss 15 036 against the nominal 26 654 and a noise floor near 2 400).
+    starts: ClassVar[tuple] = tuple({"offset_V": s * m} for m in (0.005, 0.01, 0.04) for s in (1.0, -1.0)) + (
+        {"offset_V": -0.02},)
     configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
     regimes: ClassVar[tuple] = ("small opening",)
 

@@ -57,6 +57,13 @@ DEV = [
     ("heat_transfer", {"heat_transfer": {"tau_th_s": 1.0}}, 213),
     ("null_b", {}, 214),
     ("pair_lag_pressure", {"frictional_lag": {"tau_s": 0.02}, "pressure_dependent_friction": {"kappa": 0.15}}, 215),
+    # At 0.01 V and 4 ms the nominal fit's held-out MAE on the most affected signal was 8.0x
+    # and 8.7x the noise MAE (session 23), beyond the "at most about twice". The
+    # misfit is linear in either magnitude to first order and adds to the noise as
+    # sqrt(n^2 + m^2), so a ratio of 2 needs the magnitude times sqrt(3) / sqrt(r^2 - 1):
+    # 0.22 and 0.20 of those.
+    ("valve_null_offset_small", {"valve_null_offset": {"offset_V": 0.0022}}, 216),
+    ("sensor_delay_small", {"sensor_delay": {"signal": "p_A", "delay_s": 0.0008}}, 217),
 ]
 HELDBACK = [
     ("hb_null", {}, 901),
@@ -67,6 +74,9 @@ HELDBACK = [
     ("hb_valve_leakage", {"valve_leakage": {"G_kg_s_Pa": 0.9e-11}}, 906),
     ("hb_spool", {"valve_spool_dynamics": {"f_n_hz": 20.0, "zeta": 0.7}}, 907),
     ("hb_pair_offset_delay", {"valve_null_offset": {"offset_V": 0.012}, "sensor_delay": {"signal": "p_B", "delay_s": 0.005}}, 908),
+    # Sized by the rule of the small dev ones (session 23), before any held-back run.
+    ("hb_valve_null_offset_small", {"valve_null_offset": {"offset_V": -0.0025}}, 909),
+    ("hb_sensor_delay_small", {"sensor_delay": {"signal": "p_B", "delay_s": 0.001}}, 910),
 ]
 
 

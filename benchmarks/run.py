@@ -63,6 +63,20 @@ def _timeit(f, repeats=3):
     return float(np.median(ts))
 
 
+def _timeit_interleaved(fs, rounds=15):
+    """Median wall time of each of ``fs``, timed in turn for ``rounds`` rounds (after one warm
+    call each)."""
+    for f in fs:
+        f()
+    ts = [[] for _ in fs]
+    for _ in range(rounds):
+        for f, t in zip(fs, ts):
+            t0 = time.perf_counter()
+            f()
+            t.append(time.perf_counter() - t0)
+    return [float(np.median(t)) for t in ts]
+
+
 # ----------------------------------------------------------------------------- SciPy reference
 class NumpyVessel:
     """The vessel circuit of Eq 4.20 with the extended flow function (Eq 4.19, square
@@ -273,29 +287,47 @@ def bench_gradient():
 
 
 def bench_batching(quick=False):
+    from kneeid.batch import VECTORISE_FROM
+    from kneeid.circuit import SolverSettings
+    from kneeid.fit import _batched_simulator
+
     truth = thesis_circuit()
     proto = {p.test_id: p for p in dynamic_protocols()}["vessel_sine_2Hz"]
     t = np.arange(0, 1.0, 5e-3)
     th = np.arange(0, 1.0, 1e-2)
     rng = np.random.default_rng(0)
-    single = jax.jit(lambda c, i: truth.simulate("vessel", i).signals["p_vessel"])
-    vm = jax.jit(jax.vmap(lambda i: truth.simulate("vessel", i).signals["p_vessel"]))
+    # Every path takes the circuit as an argument, as kneeid's simulators do (new parameters
+    # reuse the compiled code): a closed-over circuit would spare the batched call the
+    # flattening of its leaves that each single call pays.
+    single = jax.jit(lambda c, i: c.simulate("vessel", i).signals["p_vessel"])
+    vm = jax.jit(jax.vmap(lambda c, i: c.simulate("vessel", i).signals["p_vessel"], in_axes=(None, 0)))
+    mp = jax.jit(lambda c, b: jax.lax.map(lambda i: c.simulate("vessel", i).signals["p_vessel"], b))
+    lib = _batched_simulator("vessel", SolverSettings())
     steps_of = jax.jit(jax.vmap(lambda i: truth.simulate("vessel", i).num_steps))
     rows = []
-    for n in ((1, 4, 16, 64) if quick else (1, 4, 16, 64, 256)):
+    for n in ((1, 4, 8, 16, 64) if quick else (1, 2, 4, 8, 16, 64, 256)):
         ins = [make_inputs(t, command({**proto.signal, "amplitude": float(a)}, th), th, np.full(t.shape, 7e5),
                            initial=(float(p0), P_ATM, 0.0), channel=0, volume=4e-4)
                for a, p0 in zip(rng.uniform(1.0, 3.0, n), rng.uniform(1.5e5, 6e5, n))]
         batch, _ = stack(ins)
-        # Calls of a millisecond: the median of 9, so that one descheduled call does not set it.
-        t_b = _timeit(lambda: jax.block_until_ready(vm(batch)), repeats=9)
-        t_s = _timeit(lambda: [jax.block_until_ready(single(truth, i)) for i in ins], repeats=9)
+        # Calls of a millisecond: the four paths timed in turn, 15 rounds, the median of each,
+        # so that neither one descheduled call nor a drift of the machine's speed during the
+        # section sets a ratio (timed one after the other, one path ran 1.7x apart from itself).
+        paths = (lambda: [jax.block_until_ready(single(truth, i)) for i in ins],
+                 lambda: jax.block_until_ready(vm(truth, batch)),
+                 lambda: jax.block_until_ready(mp(truth, batch)),
+                 lambda: jax.block_until_ready(lib(truth, batch).signals["p_vessel"]))
+        t_s, t_v, t_m, t_l = _timeit_interleaved(paths, rounds=15)
         # A vmapped adaptive solve steps every member until the slowest is done: the batch
         # pays n * max(steps) against the single calls' sum(steps).
         steps = np.asarray(steps_of(batch))
-        rows.append({"N": n, "batched_per_test_s": t_b / n, "single_per_test_s": t_s / n, "ratio_batched_over_single": t_b / t_s,
+        rows.append({"N": n, "single_per_test_s": t_s / n, "vmap_per_test_s": t_v / n, "map_per_test_s": t_m / n,
+                     "batched_per_test_s": t_l / n, "ratio_vmap_over_single": t_v / t_s, "ratio_map_over_single": t_m / t_s,
+                     "ratio_batched_over_single": t_l / t_s, "library": "vmap" if n >= VECTORISE_FROM else ("direct" if n == 1 else "lax.map"),
                      "steps_max_over_mean": float(steps.max() / steps.mean())})
-    return {"rows": rows, "test": "vessel, 1 s of the 2 Hz sine, random amplitude and start", "target": "ratio <= 1"}
+    return {"rows": rows, "test": "vessel, 1 s of the 2 Hz sine, random amplitude and start; batched: kneeid's "
+            f"simulator (kneeid.batch.map_tests: lax.map below {VECTORISE_FROM} tests, vmap from there)",
+            "target": "ratio <= 1"}
 
 
 def bench_rtf(n_batch=64):
@@ -546,10 +578,15 @@ def markdown(rep):
             L.append(f"| {k} | {v['parameters']} | {v['loss_s']:.3f} | {v['value_and_grad_s']:.3f} | {v['ratio']:.2f} | {sens} | <= 5 |")
         L.append("")
     if "batching" in rep:
-        L += ["## Batching", "", f"{rep['batching']['test']}.", "", "| N | batched per test (ms) | single per test (ms) | ratio (target <= 1) | steps max / mean |", "|---|---|---|---|---|"]
+        L += ["## Batching", "", f"{rep['batching']['test']}.", "",
+              "| N | single per test (ms) | vmap / single | lax.map / single | kneeid | batched per test (ms) | ratio (target <= 1) | steps max / mean |",
+              "|---|---|---|---|---|---|---|---|"]
         for r in rep["batching"]["rows"]:
             lock = f"{r['steps_max_over_mean']:.2f}" if "steps_max_over_mean" in r else ""
-            L.append(f"| {r['N']} | {1e3 * r['batched_per_test_s']:.2f} | {1e3 * r['single_per_test_s']:.2f} | {r['ratio_batched_over_single']:.2f} | {lock} |")
+            alt = (f"{r['ratio_vmap_over_single']:.2f} | {r['ratio_map_over_single']:.2f} | {r['library']}"
+                   if "ratio_map_over_single" in r else " | | vmap")
+            L.append(f"| {r['N']} | {1e3 * r['single_per_test_s']:.2f} | {alt} | {1e3 * r['batched_per_test_s']:.2f} | "
+                     f"{r['ratio_batched_over_single']:.2f} | {lock} |")
         L.append("")
     if "rtf" in rep:
         L += ["## Real-time factor", "", "One test per call, and N variants of it in one vmapped call (simulated seconds per wall second).", "",

@@ -64,6 +64,11 @@ DEV = [
     # 0.22 and 0.20 of those.
     ("valve_null_offset_small", {"valve_null_offset": {"offset_V": 0.0022}}, 216),
     ("sensor_delay_small", {"sensor_delay": {"signal": "p_A", "delay_s": 0.0008}}, 217),
+    # The same rule: frictional lag's 20 ms left 6.25x (0.28 of it), the spool's 25 Hz
+    # (equivalent delay 2 zeta / omega_n = 10.2 ms) a nominal loss of 179 212, 2L/n = 74
+    # (0.20 of the delay: 2.0 ms, 125 Hz at zeta 0.8).
+    ("frictional_lag_small", {"frictional_lag": {"tau_s": 0.0056}}, 218),
+    ("valve_spool_dynamics_small", {"valve_spool_dynamics": {"f_n_hz": 125.0, "zeta": 0.8}}, 219),
 ]
 HELDBACK = [
     ("hb_null", {}, 901),
@@ -77,6 +82,8 @@ HELDBACK = [
     # Sized by the rule of the small dev ones (session 23), before any held-back run.
     ("hb_valve_null_offset_small", {"valve_null_offset": {"offset_V": -0.0025}}, 909),
     ("hb_sensor_delay_small", {"sensor_delay": {"signal": "p_B", "delay_s": 0.001}}, 910),
+    ("hb_frictional_lag_small", {"frictional_lag": {"tau_s": 0.007}}, 911),
+    ("hb_spool_small", {"valve_spool_dynamics": {"f_n_hz": 110.0, "zeta": 0.7}}, 912),
 ]
 
 

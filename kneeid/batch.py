@@ -113,6 +113,31 @@ def stack(inputs: list[TestInputs], hold_time: bool = False) -> tuple[TestInputs
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *padded), np.stack(masks)
 
 
+#: Narrowest batch that :func:`map_tests` vectorises. A vmapped adaptive solve steps every
+#: member until the slowest is done and vectorises a few lanes poorly: per vessel test, over
+#: single calls, vmap cost 1.30 / 0.99 / 0.88 / 0.61x at 2 / 4 / 8 / 16 tests, lax.map
+#: 0.80 / 0.75 / 0.70 / 0.68x (benchmarks/run.py, section batching, 2026-12-17).
+VECTORISE_FROM = 16
+
+
+def map_tests(fn, vectorise_from: int = VECTORISE_FROM):
+    """``fn(shared, member)`` over a stacked batch of members (leading axis): ``jax.vmap``
+    from ``vectorise_from`` members on, below that ``jax.lax.map``, each member solved on its
+    own (no lockstep) within one compiled call (one member: ``fn`` itself). The width is a static shape, so the choice is
+    made when tracing; under :func:`over_devices` it is each device's share."""
+
+    def call(shared, batch):
+        n = int(jax.tree_util.tree_leaves(batch)[0].shape[0])
+        if n >= vectorise_from:
+            return jax.vmap(fn, in_axes=(None, 0))(shared, batch)
+        if n == 1:
+            out = fn(shared, jax.tree_util.tree_map(lambda x: x[0], batch))
+            return jax.tree_util.tree_map(lambda x: x[None], out)
+        return jax.lax.map(lambda member: fn(shared, member), batch)
+
+    return call
+
+
 def shard(batch, devices=None):
     """Place a stacked batch (leading axis = tests) across ``devices`` (default: all of
     ``jax.devices()``) with :mod:`jax.sharding`, padding the batch by repeating its last test

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .batch import inputs_from_test, measured, over_devices, stack
+from .batch import inputs_from_test, map_tests, measured, over_devices, stack
 from .circuit import SIGNALS, Circuit, SolverSettings, TestInputs, simulate_sensitivities
 from .gas import P_ATM, P_CR
 from .recording import Recording
@@ -486,15 +486,14 @@ _SIMULATORS: dict = {}
 
 
 def _batched_simulator(conf: str, settings: SolverSettings):
-    """One jitted, vmapped simulator per configuration and solver settings, kept for the
-    process: the circuit is an argument, not a constant, so new parameters (every stage of a
+    """One jitted, batched (:func:`kneeid.batch.map_tests`) simulator per configuration and
+    solver settings, kept for the process: the circuit is an argument, not a constant, so new parameters (every stage of a
     fit, every model of a comparison) reuse the compiled code for batches of equal shape."""
     key = (conf, settings.solver, settings.rtol, settings.atol, settings.dt0, settings.max_steps, settings.adjoint,
            settings.checkpoints)
     if key not in _SIMULATORS:
         # (a driven rod with an effect state is not split: see _window_functions)
-        _SIMULATORS[key] = over_devices(jax.jit(jax.vmap(lambda c, i: c.simulate(conf, i, settings),
-                                                         in_axes=(None, 0))), (None, 0),
+        _SIMULATORS[key] = over_devices(jax.jit(map_tests(lambda c, i: c.simulate(conf, i, settings))), (None, 0),
                                         split=conf != "cylinder_driven")
     return _SIMULATORS[key]
 

@@ -68,6 +68,31 @@ def test_over_devices_splits_an_odd_batch_and_matches_one_device():
     assert (3, 3) in seen  # 5 members padded to 6, three per device
 
 
+
+def test_map_tests_solves_narrow_batches_one_by_one_and_wide_ones_vectorised():
+    import jax
+    import numpy as np
+
+    from kneeid import make_inputs, thesis_circuit
+    from kneeid.batch import map_tests, stack
+
+    c = thesis_circuit()
+    t = np.arange(0, 0.3, 5e-3)
+    th = np.arange(0, 0.3, 1e-2)
+    ins = [make_inputs(t, 5.0 + a * np.sin(4 * np.pi * th), th, np.full(t.shape, 7e5), initial=(p0, 1e5, 0.0),
+                       channel=0, volume=4e-4) for a, p0 in ((1.0, 2e5), (2.5, 4e5), (1.5, 6e5))]
+    batch, _ = stack(ins)
+    single = np.stack([np.asarray(c.simulate("vessel", i).signals["p_vessel"]) for i in ins])
+    member = lambda circ, i: circ.simulate("vessel", i).signals["p_vessel"]
+    n_vmap = jax.jit(jax.vmap(member, in_axes=(None, 0))).lower(c, batch).as_text().count("stablehlo.while")
+    for width, mapped in ((4, True), (3, False)):  # 3 members: lax.map below 4, vmap from 3
+        f = jax.jit(map_tests(member, vectorise_from=width))
+        np.testing.assert_allclose(np.asarray(f(c, batch)), single, rtol=1e-9, atol=1e-3)  # Pa (float rounding)
+        # lax.map is a scan, one loop more around the solver's
+        assert f.lower(c, batch).as_text().count("stablehlo.while") == n_vmap + mapped
+    one = jax.tree_util.tree_map(lambda x: x[1:2], batch)  # one member: the member's own solve
+    np.testing.assert_allclose(np.asarray(jax.jit(map_tests(member))(c, one)), single[1:2], rtol=1e-9, atol=1e-3)
+
 FREE_ROD = textwrap.dedent("""
     import sys
     import jax
@@ -81,7 +106,7 @@ FREE_ROD = textwrap.dedent("""
     sig = run(inp)
     np.save(sys.argv[1], np.stack([np.asarray(sig[k]) for k in ("p_A", "p_B", "x", "v")]))
     hlo = run.as_text()
-    print("entry while loops", hlo[hlo.index("ENTRY"):].count(" while("))
+    print("entry while loops", hlo[hlo.index("ENTRY"):].count("stablehlo.while"))
 """)
 
 

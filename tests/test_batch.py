@@ -106,7 +106,7 @@ FREE_ROD = textwrap.dedent("""
     sig = run(inp)
     np.save(sys.argv[1], np.stack([np.asarray(sig[k]) for k in ("p_A", "p_B", "x", "v")]))
     hlo = run.as_text()
-    print("entry while loops", hlo[hlo.index("ENTRY"):].count("stablehlo.while"))
+    print("entry while loops", hlo[hlo.index("ENTRY"):].count(" while("))
 """)
 
 

@@ -134,7 +134,7 @@ def main():
     out = Path(a.out) / a.set
     out.mkdir(parents=True, exist_ok=True)
     summary_path = out / "summary.json"
-    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    summary = _load_summary(summary_path)
     mine = {}  # the rows this run wrote
     for name, effects, seed in scen:
         if name in summary:
@@ -173,7 +173,7 @@ def main():
         # may have added or rewritten rows since this one started (two runs each wrote back
         # only their own start).
         mine[name] = row
-        summary = (json.loads(summary_path.read_text()) if summary_path.exists() else {}) | mine
+        summary = _load_summary(summary_path) | mine
         tmp = summary_path.with_name(f"{summary_path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(summary, indent=1, default=float))
         tmp.replace(summary_path)
@@ -183,12 +183,19 @@ def main():
     print(_table(summary))
 
 
+def _load_summary(path: Path) -> dict:
+    """The rows of ``summary.json`` so far (none if absent). Rows written before top-1 was
+    what the diagnosis names get that top-1 from their conclusion."""
+    summary = json.loads(path.read_text()) if path.exists() else {}
+    for r in summary.values():
+        r["top1"] = r["conclusion"].split("+")[0]
+    return summary
+
+
 def _table(summary):
     lines = ["| scenario | truth | top-1 (named) | best score | conclusion | held-out MAE before -> after "
              "| nominal / noise MAE | gap closed | magnitude truth / recovered | seconds |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in summary.values():  # rows written before top-1 was what the diagnosis names
-        r["top1"] = r["conclusion"].split("+")[0]
     for name, r in summary.items():
         imp = r.get("improvement") or {}
         mae = (f"{imp['signal']} {imp['heldout_mae_before']:.4g} -> {imp['heldout_mae_after']:.4g}" if imp else "")

@@ -115,16 +115,17 @@ def stack(inputs: list[TestInputs], hold_time: bool = False) -> tuple[TestInputs
 
 #: Narrowest batch that :func:`map_tests` vectorises. A vmapped adaptive solve steps every
 #: member until the slowest is done and vectorises a few lanes poorly: per vessel test, over
-#: single calls, vmap cost 1.30 / 0.99 / 0.88 / 0.61x at 2 / 4 / 8 / 16 tests, lax.map
-#: 0.80 / 0.75 / 0.70 / 0.68x (benchmarks/run.py, section batching, 2026-12-17).
+#: single calls, vmap cost 1.28 / 0.97 / 0.87 / 0.56x at 2 / 4 / 8 / 16 tests, lax.map
+#: 0.76 / 0.74 / 0.72 / 0.69x (benchmarks/results/report.md, section batching, 2026-12-17).
 VECTORISE_FROM = 16
 
 
 def map_tests(fn, vectorise_from: int = VECTORISE_FROM):
     """``fn(shared, member)`` over a stacked batch of members (leading axis): ``jax.vmap``
     from ``vectorise_from`` members on, below that ``jax.lax.map``, each member solved on its
-    own (no lockstep) within one compiled call (one member: ``fn`` itself). The width is a static shape, so the choice is
-    made when tracing; under :func:`over_devices` it is each device's share."""
+    own (no lockstep) within one compiled call (one member: ``fn`` itself). The width is a
+    static shape, so the choice is made when tracing; under :func:`over_devices` it is each
+    device's share."""
 
     def call(shared, batch):
         n = int(jax.tree_util.tree_leaves(batch)[0].shape[0])

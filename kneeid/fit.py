@@ -487,8 +487,9 @@ _SIMULATORS: dict = {}
 
 def _batched_simulator(conf: str, settings: SolverSettings):
     """One jitted, batched (:func:`kneeid.batch.map_tests`) simulator per configuration and
-    solver settings, kept for the process: the circuit is an argument, not a constant, so new parameters (every stage of a
-    fit, every model of a comparison) reuse the compiled code for batches of equal shape."""
+    solver settings, kept for the process: the circuit is an argument, not a constant, so new
+    parameters (every stage of a fit, every model of a comparison) reuse the compiled code for
+    batches of equal shape."""
     key = (conf, settings.solver, settings.rtol, settings.atol, settings.dt0, settings.max_steps, settings.adjoint,
            settings.checkpoints)
     if key not in _SIMULATORS:

@@ -70,6 +70,7 @@ DEV = [
     ("frictional_lag_small", {"frictional_lag": {"tau_s": 0.0056}}, 218),
     ("valve_spool_dynamics_small", {"valve_spool_dynamics": {"f_n_hz": 125.0, "zeta": 0.8}}, 219),
 ]
+RATE_HZ = 200.0  # the recordings' output rate (block averages of the rig's 1 kHz capture)
 HELDBACK = [
     ("hb_null", {}, 901),
     ("hb_pressure_dependent_friction", {"pressure_dependent_friction": {"kappa": 0.2}}, 902),
@@ -85,6 +86,18 @@ HELDBACK = [
     ("hb_frictional_lag_small", {"frictional_lag": {"tau_s": 0.007}}, 911),
     ("hb_spool_small", {"valve_spool_dynamics": {"f_n_hz": 110.0, "zeta": 0.7}}, 912),
 ]
+
+
+def gap_to_floor(imp: dict, sigma_true: float, sigma_estimated: float) -> dict:
+    """Fraction of the gap to the noise floor closed on held-out tests. The floor is the MAE
+    of white noise of the rig's known std (sqrt(2 / pi) sigma): the data's own estimate
+    (:func:`kneeid.fit.noise_level`, MAD of second differences) reads high where a signal
+    has fast genuine detail, as the fixed rod's force does at the 100 Hz command steps, and a
+    high floor overstates the gap closed (over 100 % in session 24)."""
+    b, f = imp["heldout_mae_before"], imp["heldout_mae_after"]
+    floor = np.sqrt(2.0 / np.pi) * sigma_true
+    return {"noise_mae": floor, "noise_mae_estimated": np.sqrt(2.0 / np.pi) * sigma_estimated,
+            "gap_closed": (b - f) / (b - floor) if b > floor else None, "nominal_over_noise": b / floor}
 
 
 def recovered_vs_truth(effects: dict, finding: dict):
@@ -127,6 +140,9 @@ def main():
     ap.add_argument("--max-steps", type=int, default=20)
     ap.add_argument("--candidate-steps", type=int, default=6)
     ap.add_argument("--top", type=int, default=2)
+    ap.add_argument("--refloor", action="store_true",
+                    help="recompute the noise floor and gap columns of the rows already in the "
+                         "summary (rows written before the floor was the rig's known noise)")
     a = ap.parse_args()
     scen = DEV if a.set == "dev" else HELDBACK
     if a.only:
@@ -135,6 +151,9 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     summary_path = out / "summary.json"
     summary = _load_summary(summary_path)
+    if a.refloor:
+        _refloor(summary, out)
+        _write_summary(summary, summary_path)
     mine = {}  # the rows this run wrote
     for name, effects, seed in scen:
         if name in summary:
@@ -143,7 +162,7 @@ def main():
         t0 = time.time()
         rec_path = out / f"{name}.h5"
         if not rec_path.exists():
-            rec = VirtualRig(effects=effects, seed=seed).record(diagnosis_protocols(), output_rate_hz=200.0)
+            rec = VirtualRig(effects=effects, seed=seed).record(diagnosis_protocols(), output_rate_hz=RATE_HZ)
             write_recording(rec, rec_path)
         rec = read_recording(rec_path)
         rep = diagnose(rec, out / name, max_steps=a.max_steps, candidate_steps=a.candidate_steps, top=a.top,
@@ -161,12 +180,9 @@ def main():
                "truth": "+".join(sorted(effects)) or "none", "seconds": time.time() - t0, "improvement": imp}
         if imp:
             sig = imp["signal"]
-            sigma = float(np.median([noise_level(t.data[sig]) for t in rec.tests.values() if sig in t.data]))
-            floor = 0.798 * sigma
-            b, f = imp["heldout_mae_before"], imp["heldout_mae_after"]
-            row["noise_mae"] = floor
-            row["gap_closed"] = (b - f) / (b - floor) if b > floor else None
-            row["nominal_over_noise"] = b / floor
+            row |= gap_to_floor(imp, VirtualRig(effects=effects, seed=seed).noise_std(sig, RATE_HZ),
+                                float(np.median([noise_level(t.data[sig]) for t in rec.tests.values()
+                                                 if sig in t.data])))
         rv = recovered_vs_truth(effects, acc[0] if acc else top)
         row["magnitude_truth_recovered"] = rv
         # This run's rows merged into the file as it is now: another run into the same folder
@@ -174,13 +190,29 @@ def main():
         # only their own start).
         mine[name] = row
         summary = _load_summary(summary_path) | mine
-        tmp = summary_path.with_name(f"{summary_path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(summary, indent=1, default=float))
-        tmp.replace(summary_path)
-        (out / "summary.md").write_text(_table(summary))
+        _write_summary(summary, summary_path)
         print(f"{name}: truth {row['truth']}, top-1 {row['top1']}, conclusion {row['conclusion']} "
               f"({row['seconds']:.0f} s)", flush=True)
     print(_table(summary))
+
+
+def _refloor(summary: dict, out: Path):
+    """Rewrite the floor columns of every row from its stored held-out MAEs, in place."""
+    for name, row in summary.items():
+        imp = row.get("improvement")
+        if not imp:
+            continue
+        sig = imp["signal"]
+        rec = read_recording(out / f"{name}.h5")
+        est = float(np.median([noise_level(t.data[sig]) for t in rec.tests.values() if sig in t.data]))
+        row |= gap_to_floor(imp, VirtualRig(effects=row["effects"], seed=row["seed"]).noise_std(sig, RATE_HZ), est)
+
+
+def _write_summary(summary: dict, path: Path):
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(summary, indent=1, default=float))
+    tmp.replace(path)
+    path.with_name("summary.md").write_text(_table(summary))
 
 
 def _load_summary(path: Path) -> dict:

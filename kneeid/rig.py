@@ -142,6 +142,20 @@ class VirtualRig:
                 "supply_ripple_Pa": self.supply_ripple_Pa, "noise_scale": self.noise_scale,
                 "sensors": SENSORS, "adc_bits": ADC_BITS}
 
+    def noise_std(self, signal: str, output_rate_hz: float | None = None) -> float:
+        """Standard deviation of the white measurement noise on ``signal`` as recorded at
+        ``output_rate_hz`` [SI]: the sensor's noise and the ADC's quantisation (LSB^2 / 12,
+        16 bit over +-10 V) at the capture rate, divided by sqrt(factor) by the block average
+        of :meth:`record`. The floor a perfect model's residual reaches (its MAE is
+        sqrt(2 / pi) times this); the per-test sensor offset is not in it."""
+        if signal not in ("p_supply", "p_vessel", "p_A", "p_B", "x", "F"):
+            raise ValueError(f"virtual rig: no sensor records {signal!r}")
+        sp = SENSORS["x" if signal == "x" else "F" if signal == "F" else "pressure"]
+        lsb = 20.0 / 2**ADC_BITS * sp["per_volt"]
+        var = (self.noise_scale * sp["noise"]) ** 2 + lsb**2 / 12.0
+        factor = round(self.sample_rate_hz / (output_rate_hz or self.sample_rate_hz))
+        return float(np.sqrt(var / factor))
+
     # ------------------------------------------------------------------ true physics
     def _true_run(self, proto: Protocol, t: np.ndarray, t_hold: np.ndarray, u_hold: np.ndarray,
                   ripple_phase: float) -> dict:

@@ -58,6 +58,21 @@ def test_each_hidden_effect_changes_the_recording_and_is_recorded(effect):
     assert any(d > scale[k] for k, d in diffs.items()), diffs
 
 
+@pytest.mark.parametrize("rate", [1000.0, 200.0])
+def test_noise_std_is_the_recorded_noise(rate):
+    """The noisy recording minus the noise-free one (same seed, same draws) is offset plus
+    noise; its spread must be what ``noise_std`` says, after the block average too."""
+    noisy = VirtualRig(seed=8).record([SHORT_VESSEL], output_rate_hz=rate).tests["vessel_short"].data
+    clean = VirtualRig(seed=8, noise_scale=0.0).record([SHORT_VESSEL], output_rate_hz=rate).tests["vessel_short"].data
+    rig = VirtualRig(seed=8)
+    for sig in ("p_vessel", "p_supply"):
+        d = noisy[sig] - clean[sig]
+        assert np.std(d) == pytest.approx(rig.noise_std(sig, rate), rel=0.15), sig
+    assert rig.noise_std("F", 200.0) == pytest.approx(np.sqrt((1.0 + (20 / 2**16 * 500) ** 2 / 12) / 5), rel=1e-12)
+    with pytest.raises(ValueError, match="no sensor records 'u'"):
+        rig.noise_std("u")
+
+
 def test_unknown_effect_is_refused():
     with pytest.raises(ValueError, match="unknown effects"):
         VirtualRig(effects={"gremlins": {}})

@@ -340,12 +340,11 @@ class Circuit(eqx.Module):
         for ld in loads:
             m_in, m_ex = flows[ld]
             ctx[f"m_valve_{ld}"] = m_in - m_ex
+            ctx[f"m_in_{ld}"], ctx[f"m_ex_{ld}"] = m_in, m_ex
             parts = [m_in, -m_ex]
-            m_net = m_in - m_ex
             for e, z in pairs:
                 if type(e).flow_into_load is not AbstractEffect.flow_into_load:
-                    m_net = e.flow_into_load(ld, m_net, z, ctx)
-                    parts = [m_net]
+                    parts = e.flow_into_load(ld, parts, z, ctx)
             parts = parts + extra[ld]
             ctx[f"m_net_{ld}"] = sum(parts)
             dp = chamber_pressure_rate(self.heat, ctx[f"p_{ld}"], ctx[f"V_{ld}"], dvol[ld], jnp.stack(parts))

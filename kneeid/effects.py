@@ -12,7 +12,8 @@ trainable parameters (declared with kind and scale in ``parameters``, for
 2. :meth:`~AbstractEffect.inlet_pressure` -- the valve's inlet pressure;
 3. :meth:`~AbstractEffect.port_pressure` -- the pressure the valve sees at a load's port;
    :meth:`~AbstractEffect.extra_flows` -- mass flows added to each load;
-4. :meth:`~AbstractEffect.flow_into_load` -- the net valve flow as it reaches the load;
+4. :meth:`~AbstractEffect.flow_into_load` -- the valve's inflow and exhaust flow as they reach
+   the load;
 5. :meth:`~AbstractEffect.pressure_rate` -- dP/dt of each load;
 6. :meth:`~AbstractEffect.friction` -- the friction force;
 7. :meth:`~AbstractEffect.observe` -- the signals as the sensors report them;
@@ -40,6 +41,8 @@ from .friction import StribeckFriction, _smoothstep, _soft_saturate
 from .gas import P_ATM, R_AIR, T_REF
 
 _TAU_FLOOR = 2e-4
+#: Time constant (s) a tube's lag state keeps at the null (:class:`TubeDynamics`).
+_TUBE_FLOOR = 2e-3
 _TINY = 1e-12
 
 #: Which configurations have which loads (pressure nodes fed by the valve).
@@ -111,8 +114,11 @@ class AbstractEffect(eqx.Module):
         """Mass flows (kg/s) added to each load, by load name."""
         return {}
 
-    def flow_into_load(self, load, m_net, z, ctx):
-        return m_net
+    def flow_into_load(self, load, parts, z, ctx):
+        """The valve's flows as they reach ``load``: ``parts`` is [inflow, -exhaust flow]
+        (kg/s, each keeps its sign, so Eq 4.4's polytropic exponent of each direction
+        applies)."""
+        return parts
 
     def pressure_rate(self, load, dp, z, ctx):
         return dp
@@ -414,21 +420,57 @@ class PistonLeakage(AbstractEffect):
 
 
 class TubeDynamics(AbstractEffect):
-    """Resistance of the tube between valve port and load (the resistive part of Richer and
-    Hurmuzlu's line model): the valve sees the port pressure P_t = P + R m, m the valve's net
-    flow into the load evaluated at P (one explicit correction), so charging and exhausting
-    flows both lag the nominal ones at high flow (``R_Pa_s_kg`` in Pa s/kg)."""
+    """A tube between valve port and load, lumped as its first mode (the lumped
+    resistance-capacitance form of Richer and Hurmuzlu's line model): a resistance and a
+    capacitive lag.
+
+    - Resistance: the valve sees the port pressure P_t = P + R m, m the valve's net flow into
+      the load evaluated at P (one explicit correction), so charging and exhausting flows both
+      fall short of the nominal ones at high flow (``R_Pa_s_kg`` in Pa s/kg).
+    - Lag: the gas the valve delivers fills the tube's volume before it reaches the load, so
+      the flow into the load follows the valve's through a first-order lag of the line's time
+      constant tau = R_t C_t (``tau_s`` in s; C_t = V_t / (R T) the tube's capacitance).
+
+    The lag acts on the inflow and on the exhaust flow apart (a state q each per load), so
+    each keeps its sign and Eq 4.4's exponent of its direction. A lag's state with a time
+    constant tau -> 0 is stiff for the explicit solver; here q follows its flow m at
+    T = sqrt(tau^2 + floor^2) (floor ``_TUBE_FLOOR``, 2 ms) and the load receives
+    m + (q - m) tau / T. That is m exactly at tau = 0 (the nominal model, the states only ride
+    along), m - tau dm/dt to first order in tau (the lag's own first-order term, so the score
+    at the null is the lag's), the same mass deficit tau Dm after a flow step as a lag of tau,
+    and a lag of tau for tau >> floor; steps of the solver stay above ~the floor. The tube's
+    volume itself is in the load's dead volume, a nominal parameter."""
 
     R_Pa_s_kg: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    tau_s: Array = eqx.field(converter=jnp.asarray, default=0.0)
     name: ClassVar[str] = "tube_dynamics"
-    parameters: ClassVar[dict] = {"R_Pa_s_kg": ("nonneg", 1e6)}
-    null: ClassVar[dict] = {"R_Pa_s_kg": 0.0}
-    probe: ClassVar[dict] = {"R_Pa_s_kg": 1e6}
+    parameters: ClassVar[dict] = {"R_Pa_s_kg": ("nonneg", 1e6), "tau_s": ("nonneg", 1e-2)}
+    null: ClassVar[dict] = {"R_Pa_s_kg": 0.0, "tau_s": 0.0}
+    probe: ClassVar[dict] = {"R_Pa_s_kg": 1e6, "tau_s": 0.002}
     configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
     regimes: ClassVar[tuple] = ("large opening", "command step")
 
+    def n_states(self, configuration):
+        return 2 * len(LOADS[configuration]) if configuration in self.configurations else 0
+
+    def state_scale(self, configuration):
+        return jnp.full((self.n_states(configuration),), 0.1)  # kg/s
+
     def port_pressure(self, load, p, m_net, ctx):
         return p + self.R_Pa_s_kg * m_net
+
+    def _time_constant(self):
+        return jnp.sqrt(self.tau_s**2 + _TUBE_FLOOR**2)
+
+    def flow_into_load(self, load, parts, z, ctx):
+        k = 2 * ctx["loads"].index(load)
+        w = self.tau_s / self._time_constant()
+        m_in, m_ex = parts[0], -parts[1]
+        return [m_in + (z[k] - m_in) * w, -(m_ex + (z[k + 1] - m_ex) * w)] + list(parts[2:])
+
+    def state_rate(self, z, ctx):
+        m = jnp.stack([f for ld in ctx["loads"] for f in (ctx[f"m_in_{ld}"], ctx[f"m_ex_{ld}"])])
+        return (m - z) / self._time_constant()
 
 
 class SupplyPressureDroop(AbstractEffect):

@@ -32,9 +32,10 @@ def _with(circuit, *effects):
 
 
 #: Largest deviation at the null allowed per effect (SI of the signal): exact for every
-#: candidate but the two whose lag needs a state (0.2 ms floor) and the heat-transfer state
-#: (which only changes the solver's step sequence).
-_NULL_TOL = {"frictional_lag": 200.0, "heat_transfer": 5.0, "presliding": 1.0}
+#: candidate but the two whose lag needs a state (0.2 ms floor) and the heat-transfer and
+#: tube states (which only change the solver's step sequence: measured 3.0 Pa on the
+#: vessel's charge for the tube, whose own solution is within 3.0 Pa of one at 1e-10).
+_NULL_TOL = {"frictional_lag": 200.0, "heat_transfer": 5.0, "presliding": 1.0, "tube_dynamics": 5.0}
 
 
 @pytest.mark.parametrize("conf", ["vessel", "cylinder_fixed", "cylinder_free", "cylinder_driven"])
@@ -186,6 +187,39 @@ def test_gradient_of_a_candidate_parameter_matches_finite_differences(circuit, n
     fd = float((loss(p0 + h) - loss(p0 - h)) / (2 * h))
     assert np.isfinite(g)
     assert g == pytest.approx(fd, rel=2e-3, abs=1e-12 * abs(fd) + 1e-14)
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.004])
+def test_gradient_of_the_tube_lag_matches_finite_differences(circuit, tau):
+    """At the null too: the lag's blend is smooth through tau = 0 (its derivative there is
+    the first-order lag term, what the diagnosis's score reads)."""
+    from kneeid import SolverSettings
+
+    settings = SolverSettings(rtol=1e-10, atol=1e-10, max_steps=200_000)
+    inp = _inputs("vessel")
+
+    def loss(val):
+        y = _with(circuit, make_effect("tube_dynamics", {"tau_s": val})).simulate("vessel", inp, settings).signals["p_vessel"]
+        return jnp.mean((y / 1e5) ** 2)
+
+    g = float(jax.grad(loss)(jnp.asarray(tau)))
+    h = 1e-5
+    fd = float((loss(tau + h) - loss(tau - h)) / (2 * h))
+    assert abs(fd) > 1.0  # the lag moves this loss: a vanishing derivative would not test anything
+    assert g == pytest.approx(fd, rel=2e-3)
+
+
+def test_a_tube_lag_delays_a_vessel_charge_by_its_time_constant(circuit):
+    """A first-order lag of the charging flow shifts the (nearly linear) early charge of a
+    vessel by about tau; at tau = 0 the states ride along without changing the signals."""
+    inp = _inputs("vessel")
+    t = np.asarray(inp.t)
+    y0 = np.asarray(circuit.simulate("vessel", inp).signals["p_vessel"])
+    shifts = np.arange(0.0, 0.02, 0.0002)
+    for tau in (0.005, 0.01):
+        y1 = np.asarray(_with(circuit, make_effect("tube_dynamics", {"tau_s": tau})).simulate("vessel", inp).signals["p_vessel"])
+        err = [np.mean((np.interp(t - s, t, y0)[10:90] - y1[10:90]) ** 2) for s in shifts]
+        assert 0.7 * tau <= shifts[int(np.argmin(err))] <= 1.2 * tau, tau
 
 
 def test_sensor_delay_has_finite_gradients_on_padded_times():

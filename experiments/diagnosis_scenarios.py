@@ -69,6 +69,9 @@ DEV = [
     # (0.20 of the delay: 2.0 ms, 125 Hz at zeta 0.8).
     ("frictional_lag_small", {"frictional_lag": {"tau_s": 0.0056}}, 218),
     ("valve_spool_dynamics_small", {"valve_spool_dynamics": {"f_n_hz": 125.0, "zeta": 0.8}}, 219),
+    # The 2.5e-5 m^2 restriction left the nominal fit at 1.11x the noise MAE (session 25): the
+    # valve tables absorb the droop. The droop's pressure drop goes as 1 / A_s^2: 6x at 1e-5.
+    ("supply_pressure_droop_large", {"supply_pressure_droop": {"A_s_m2": 1.0e-5}}, 220),
 ]
 RATE_HZ = 200.0  # the recordings' output rate (block averages of the rig's 1 kHz capture)
 HELDBACK = [

@@ -147,7 +147,7 @@ class VirtualRig:
         ``output_rate_hz`` [SI]: the sensor's noise and the ADC's quantisation (LSB^2 / 12,
         16 bit over +-10 V) at the capture rate, divided by sqrt(factor) by the block average
         of :meth:`record`. The floor a perfect model's residual reaches (its MAE is
-        sqrt(2 / pi) times this); the per-test sensor offset is not in it."""
+        sqrt(2 / pi) times this); the sensor's offset (one per recording) is not in it."""
         if signal not in ("p_supply", "p_vessel", "p_A", "p_B", "x", "F"):
             raise ValueError(f"virtual rig: no sensor records {signal!r}")
         sp = SENSORS["x" if signal == "x" else "F" if signal == "F" else "pressure"]

@@ -182,10 +182,7 @@ def main():
                "conclusion": rep["conclusion"],
                "truth": "+".join(sorted(effects)) or "none", "seconds": time.time() - t0, "improvement": imp}
         if imp:
-            sig = imp["signal"]
-            row |= gap_to_floor(imp, VirtualRig(effects=effects, seed=seed).noise_std(sig, RATE_HZ),
-                                float(np.median([noise_level(t.data[sig]) for t in rec.tests.values()
-                                                 if sig in t.data])))
+            row |= _floor_columns(row, rec)
         rv = recovered_vs_truth(effects, acc[0] if acc else top)
         row["magnitude_truth_recovered"] = rv
         # This run's rows merged into the file as it is now: another run into the same folder
@@ -199,16 +196,19 @@ def main():
     print(_table(summary))
 
 
+def _floor_columns(row: dict, rec) -> dict:
+    """The floor and gap columns of a row (its improvement's signal, in its recording)."""
+    imp = row["improvement"]
+    sig = imp["signal"]
+    est = float(np.median([noise_level(t.data[sig]) for t in rec.tests.values() if sig in t.data]))
+    return gap_to_floor(imp, VirtualRig(effects=row["effects"], seed=row["seed"]).noise_std(sig, RATE_HZ), est)
+
+
 def _refloor(summary: dict, out: Path):
     """Rewrite the floor columns of every row from its stored held-out MAEs, in place."""
     for name, row in summary.items():
-        imp = row.get("improvement")
-        if not imp:
-            continue
-        sig = imp["signal"]
-        rec = read_recording(out / f"{name}.h5")
-        est = float(np.median([noise_level(t.data[sig]) for t in rec.tests.values() if sig in t.data]))
-        row |= gap_to_floor(imp, VirtualRig(effects=row["effects"], seed=row["seed"]).noise_std(sig, RATE_HZ), est)
+        if row.get("improvement"):
+            row |= _floor_columns(row, read_recording(out / f"{name}.h5"))
 
 
 def _write_summary(summary: dict, path: Path):

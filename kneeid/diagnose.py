@@ -685,8 +685,10 @@ def _schur_scores(A, g, nuis, blocks, nonneg, rcond: float = 1e-10):
     the statistic is twice the loss decrease from adding the block (with the nuisance
     re-fitted) to first order. ``nonneg`` (bool per parameter): entries whose null is their
     lower bound; one whose step would go below it is held (active set). Returns per block
-    (stat, step, confounded): the Gauss-Newton step of the block, and whether the nuisance
-    spans it (relative Schur curvature below 1e-8)."""
+    (stat, step, confounded, df): the Gauss-Newton step of the block, whether the nuisance
+    spans it (relative Schur curvature below 1e-8), and the statistic's degrees of freedom,
+    the rank of the block's Schur complement (a sensor delay of a signal no test records adds
+    no curvature and no degree of freedom)."""
     A = np.asarray(A, float)
     g = np.asarray(g, float)
     nuis = np.asarray(nuis, int)
@@ -710,6 +712,12 @@ def _schur_scores(A, g, nuis, blocks, nonneg, rcond: float = 1e-10):
         rel = np.diag(S_full) / np.maximum(np.diag(A)[idx], 1e-300)
         keep = rel > 1e-8
         confounded = not keep.any()
+        df = 0
+        if keep.any():
+            k0 = np.flatnonzero(keep)
+            d0 = np.sqrt(np.maximum(np.diag(S_full)[k0], 1e-300))
+            w0 = np.linalg.eigvalsh(S_full[np.ix_(k0, k0)] / np.outer(d0, d0))
+            df = int(np.sum(w0 > rcond * max(w0.max(initial=0.0), 1e-300)))
         stat, step = 0.0, np.zeros(len(idx))
         nn = np.asarray(nonneg, bool)[idx] if np.ndim(nonneg) else np.zeros(len(idx), bool)
         for _ in range(len(idx) + 1):
@@ -728,7 +736,7 @@ def _schur_scores(A, g, nuis, blocks, nonneg, rcond: float = 1e-10):
             if not neg.any():
                 break
             keep &= ~neg
-        out.append((stat, step, bool(confounded)))
+        out.append((stat, step, bool(confounded), df))
     return out
 
 
@@ -780,9 +788,9 @@ def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candida
 
     scores = _schur_scores(A, g, nuis, [prob.effect_slices[n] for n in candidates], lower == 0.0)
     out = []
-    for n, (stat, step_e, confounded) in zip(candidates, scores):
+    for n, (stat, step_e, confounded, df) in zip(candidates, scores):
         idx = prob.effect_slices[n]
-        k = max(int(len(idx)), 1)
+        k = max(df, 1)
         estimate = np.asarray(theta_nom)[idx] + step_e
         out.append({"effect": n, "score": stat, "score_quasi": stat / phi, "df": k,
                     "p_value": _chi2_sf(stat / phi, k), "z": (stat / phi - k) / np.sqrt(2.0 * k),
@@ -813,10 +821,11 @@ def fitted_candidates(ranking: list, top: int, rivals: int = 1) -> list:
 
 
 def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, over, steps: int,
-                  log=print) -> list:
+                  log=print, base=None) -> list:
     """Profile of a candidate's magnitude, the start of its fit: list of dicts (start, loss,
     theta, states, parameters), the first the null (theta of ``cp``'s base circuit, the
-    control fit, with its window ``states``).
+    control fit, or ``base`` where given -- another effect's fit, the candidate at its null
+    -- with its window ``states``).
 
     The nominal fit has absorbed what it could of the effect into the nuisance parameters (a
     frictional lag into the Stribeck curve, say), so at those values the effect at its true
@@ -837,7 +846,7 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     cls = LIBRARY[name]
     idx = cp.effect_slices[name]
     lo, hi = cp.param.bounds()
-    th_null = _theta_at(cp, {})
+    th_null = _theta_at(cp, {}) if base is None else np.asarray(base, float)
     free = (name,)
 
     def point(label, th, st):
@@ -1052,6 +1061,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     if len(chosen) > top:
         log(f"  also fitted, acting in a regime of {chosen[0]}: {', '.join(chosen[top:])}")
     by_name = {r["effect"]: r for r in ranking}
+    #: Score estimates of the candidates scored given an accepted one (step 4b).
+    estimates = {}
+    given = []
     done = []
 
     def fit_combo(combo):
@@ -1092,9 +1104,18 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 # A pair starts from its members' own fits: one member's fit (nuisance
                 # parameters and magnitude) with the other at its null or at its own fitted
                 # magnitude, whichever start fits best (fitted alone, each may have absorbed
-                # part of the other).
-                starts = _pair_starts(combo, fits, cp, _theta_at(cp, {}))
+                # part of the other). A member never fitted alone (one scored given the
+                # other, :func:`score_candidates` at the other's fit) starts along the profile
+                # of its magnitude from the other's fit.
+                lone = [m for m in combo if (m,) not in fits]
+                starts = _pair_starts(combo, fits, cp, _theta_at(cp, {})) if not lone else []
                 losses = [tr.loss(th_s, st_s, tuple(combo), over=ref) for th_s, st_s in starts]
+                for m in lone:
+                    src = fits[(next(o for o in combo if o != m),)]
+                    base = _transfer(src["theta"], src["problem"].names, cp.names, _theta_at(cp, {}))
+                    profile = profile_start(tr, cp, m, src["states"], estimates[m], ref, profile_steps, log, base=base)
+                    starts += [(pt["theta"], pt["states"]) for pt in profile]
+                    losses += [pt["loss"] for pt in profile]
                 k_best = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
                 th0, st0 = starts[k_best]
             th, st, _, _, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: log("    " + s))
@@ -1104,7 +1125,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         kept = out / "fits" / ("+".join(combo) + ".npz") if out is not None else None
         key = np.concatenate([th_c, [candidate_steps, profile_steps, drop_steps]]
                              + ([[max_steps, screen_steps, float(cold), len(theta_starts)]] if len(combo) == 1 else [])
-                             + ([fits[(m,)]["theta"] for m in combo] if len(combo) > 1 else []))
+                             + ([fits[(m,)]["theta"] if (m,) in fits else np.asarray(estimates[m], float)
+                                 for m in combo] if len(combo) > 1 else []))
         [(th, st), (th_null, st_null), *more_nulls] = _cached(kept, key, fit, log)
         if not profile and kept is not None and kept.with_suffix(".profile.json").exists():
             doc = json.loads(kept.with_suffix(".profile.json").read_text())
@@ -1234,11 +1256,44 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     acc = [n for n in chosen if fits[(n,)]["accepted"]]
     acc.sort(key=lambda n: fits[(n,)]["criterion"])
     conclusion_effects = acc[:1]
-    if len(acc) >= 2:
-        pair = tuple(acc[:2])
+
+    def second_given(first, exclude=()):
+        """Step 4b: the other candidates scored again at the accepted one's fit (its magnitude
+        and the nominal parameters re-fitted as nuisance). A second effect that the first
+        pass ranked low -- its signature was masked by the larger first one (measured on a
+        rig with a 20 ms frictional lag and a pressure-dependent friction: the pressure
+        dependence fourth, never fitted) -- is then ranked on what the first leaves. The
+        best-scored is fitted with the first if its score test passes at ``alpha``."""
+        f1 = fits[(first,)]
+        rest = [n for n in candidates if n != first]
+        if not rest:
+            return None
+        log(f"step 4b: the other candidates scored again, given {first}")
+        cp2 = _problem(f1["circuit"], [first] + rest)
+        th2 = _transfer(f1["theta"], f1["problem"].names, cp2.names, _theta_at(cp2, {}))
+        tr2 = _Fitter(cp2, rec, train, sigmas, window)
+        key2 = np.concatenate([th2, np.asarray(list(f1["states"].values()), float)])
+        rank2 = _cached_ranking(out / f"ranking_given_{first}.json" if out is not None else None, key2, rest,
+                                lambda: score_candidates(cp2, tr2, th2, f1["states"], rest, log=log), log)
+        del tr2
+        _release_compiled()
+        for r in rank2:
+            log(f"  {r['rank']:2d}. {r['effect']:30s} score {r['score']:12.1f}  z {r['z']:10.1f}  (df {r['df']})")
+        given.append({"given": first, "ranking": rank2})
+        rank2_open = [r for r in rank2 if r["effect"] not in exclude]  # a pair already fitted is not refitted
+        best = rank2_open[0] if rank2_open else None
+        if best is None or not best["p_value"] < alpha:
+            log(f"  no second candidate passes its score test at alpha = {alpha:g}")
+            return None
+        estimates[best["effect"]] = best["estimate"]
+        log(f"  fitting {best['effect']} with {first}")
+        return (first, best["effect"])
+
+    def second_effect(pair) -> dict:
+        """Fit ``pair`` (the concluded effect first) and test the second given the first."""
         fits[pair] = fit_combo(pair)
         judge(fits[pair], null)
-        single = fits[(acc[0],)]
+        single = fits[(pair[0],)]
         k2 = fits[pair]["k"] - single["k"]
         crit2 = _chi2_quantile(1.0 - alpha, k2)
         fp = fits[pair]
@@ -1247,17 +1302,42 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             tau2 = correlation_factor(fp["r"], single["r"])
             if held:
                 tau2_h = correlation_factor(fp["r_held"], single["r_held"])
-        lr2 = 2.0 * (single["loss"] - fp["loss"]) / phi / max(tau2, 1.0)
-        lr2_h = 2.0 * (single["loss_held"] - fp["loss_held"]) / phi_h / max(tau2_h, 1.0)
-        lr2_cv = (2.0 * (_loo_against(single["loo"], null["loo"]) - _loo_against(fp["loo"], single["loo"])) / phi
+        # The over-dispersion of this comparison's null, the first effect's fit, as the first
+        # is judged with the nominal fit's: the nominal fit's includes the first effect's
+        # misfit (measured on vessel tests concealing a 0.05 V null offset and a 4 ms delay:
+        # 2 L / n of the nominal fit 1 781, of the offset's fit 4.2, and the delay, which
+        # halved the loss, scored a train LR of 1.9).
+        phi2 = max(2.0 * single["loss"] / max(n_train, 1), 1e-12) if np.isfinite(single["loss"]) else phi
+        phi2_h = (max(2.0 * single["loss_held"] / max(n_held, 1), 1e-12)
+                  if n_held and np.isfinite(single["loss_held"]) else phi_h)
+        lr2 = 2.0 * (single["loss"] - fp["loss"]) / phi2 / max(tau2, 1.0)
+        lr2_h = 2.0 * (single["loss_held"] - fp["loss_held"]) / phi2_h / max(tau2_h, 1.0)
+        lr2_cv = (2.0 * (_loo_against(single["loo"], null["loo"]) - _loo_against(fp["loo"], single["loo"])) / phi2
                   / max(tau2, 1.0) + (lr2_h if held else 0.0))
-        lr2_cv_robust = _without_largest(lr2_cv, _loo_shares(fp["loo"], single["loo"], phi * max(tau2, 1.0)))
+        lr2_cv_robust = _without_largest(lr2_cv, _loo_shares(fp["loo"], single["loo"], phi2 * max(tau2, 1.0)))
         log(f"  second effect given the first: correlation factor tau {tau2:.2f} (fitted), {tau2_h:.2f} (held out)")
         log(f"  second effect given the first: train LR {lr2:.1f}, held-out LR {lr2_h:.1f}, cross-validated LR "
             f"{lr2_cv:.1f} ({lr2_cv_robust:.1f} without its largest test) (crit {crit2:.1f})")
-        if (fp["finite"] and lr2 >= crit2 and lr2_cv >= crit2 and lr2_cv_robust >= crit2 and (lr2_h >= 0.0 or not held)
-                and fits[pair]["resolved"]):
-            conclusion_effects = list(pair)
+        ok = bool(fp["finite"] and lr2 >= crit2 and lr2_cv >= crit2 and lr2_cv_robust >= crit2
+                  and (lr2_h >= 0.0 or not held) and fp["resolved"])
+        return {"effects": list(pair), "train_lr": lr2, "heldout_lr": lr2_h, "cv_lr": lr2_cv,
+                "cv_lr_without_largest_test": lr2_cv_robust, "critical": crit2, "df": k2, "alpha": alpha,
+                "correlation_train": tau2, "correlation_heldout": tau2_h, "overdispersion_train": phi2,
+                "overdispersion_heldout": phi2_h, "given": pair[0], "accepted": ok}
+
+    # The best two accepted alone are fitted together; where that leaves one effect, the
+    # others are scored again given it (step 4b) and the best fitted with it.
+    seconds = []
+    if len(acc) >= 2:
+        seconds.append(second_effect(tuple(acc[:2])))
+    if acc and not any(t["accepted"] for t in seconds):
+        pair = second_given(acc[0], exclude=[m for t in seconds for m in t["effects"]])
+        if pair is not None:
+            seconds.append(second_effect(pair))
+    second = next((t for t in seconds if t["accepted"]), seconds[-1] if seconds else {})
+    pair = tuple(second["effects"]) if second else None
+    if second.get("accepted"):
+        conclusion_effects = list(pair)
 
     # 5. report -----------------------------------------------------------------------
     log("step 5: before/after and the report")
@@ -1292,7 +1372,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             # Whole-test simulations (initial states estimated, every test) cost minutes each on
             # a large recording (~5 min per candidate on the bundled data): taken for the
             # concluded model and the best-ranked candidate only.
-            if (n,) == best_key and sims_after:
+            if best_key and n == best_key[0] and sims_after:  # the concluded model's (a pair's too)
                 entry["improvement"] = _improvement(rec, m_nom, metrics(rec, sims_after), held)
             elif r["rank"] == 1:
                 entry["improvement"] = _improvement(rec, m_nom, metrics(rec, _simulate_whole(c_n, rec, ids, log)), held)
@@ -1300,7 +1380,26 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                                   phi * max(f["correlation_train"], 1.0))
         else:
             entry["parameters"] = {}
+        fp = fits.get(pair) if pair is not None and n in pair else None
+        if fp is not None and second:
+            entry["given"] = {"effects": list(pair), "parameters": {e.name: e.values() for e in fp["circuit"].effects
+                                                                   if e.name in pair},
+                              "test": second}
+            if f is None:  # scored given the first, fitted only with it
+                entry["parameters"] = entry["given"]["parameters"][n]
+                entry["uncertainty"] = _effect_stderr(fp["fitter"], fp["problem"], fp, n,
+                                                      phi * max(fp["correlation_train"], 1.0))
         entry["evidence"] = _evidence(n, entry, r, mismatch, f)
+        if fp is not None and second and n != second["given"]:
+            r2 = next((q for g in given for q in g["ranking"] if q["effect"] == n), None)
+            if r2 is not None:
+                entry["evidence"] += (f" Scored again given {second['given']}: ranked {r2['rank']} (z = {r2['z']:.1f}).")
+            entry["evidence"] += (
+                f" Fitted together with {second['given']}: against {second['given']} alone the likelihood-ratio "
+                f"statistic is {second['train_lr']:.1f} on the fitted tests, {second['heldout_lr']:.1f} held out and "
+                f"{second['cv_lr']:.1f} cross-validated ({second['cv_lr_without_largest_test']:.1f} without its most "
+                f"influential test) against a critical {second['critical']:.1f}, so as a second effect it is "
+                f"{'accepted' if second['accepted'] else 'not supported'}.")
         findings.append(entry)
     if not conclusion_effects:
         findings.append({"effect": "none", "accepted": True, "rank": len(findings) + 1,
@@ -1314,6 +1413,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                      "metrics": m_nom, "summary": _summary(m_nom)},
         "mismatch": mismatch,
         "findings": findings,
+        # Extension: the ranking of the other candidates given the accepted one (step 4b).
+        "ranking_given": given,
         "conclusion": conclusion,
         "split": {"train": train, "heldout": held},
         "nominal_fit": {"iterations": it, "converged": bool(conv), "loss": L_nom, "loss_heldout": L_held_nom,
@@ -1393,12 +1494,16 @@ def _effect_stderr(fitter, prob, f, name, phi) -> dict:
     """Standard errors of the effect's parameters (SI) from the Gauss-Newton curvature at its
     fit (the window states marginalised, :func:`posterior_precision`'s J^T J, taken by the
     leave-one-out prediction at the same point and reused), scaled by the over-dispersion,
-    conditional on the nominal parameters."""
+    conditional on the nominal parameters. An entry no fitted test informs (the delay of a
+    signal no test records) has no curvature: its standard error is nan, its value whatever
+    the fit's start left it at."""
     try:
         H = posterior_precision(fitter, tuple(f["combo"]), f["theta"], f["states"])
         idx = prob.effect_slices[name]
-        cov = np.linalg.pinv(H[np.ix_(idx, idx)], rcond=1e-12) * phi
+        Hee = H[np.ix_(idx, idx)]
+        cov = np.linalg.pinv(Hee, rcond=1e-12) * phi
         se_theta = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        se_theta[np.diag(Hee) <= 1e-12 * max(np.diag(Hee).max(initial=0.0), 1e-300)] = np.nan
     except Exception:  # noqa: BLE001 - an uncertainty is a report, never a failure
         return {}
     out, i = {}, 0
@@ -1446,7 +1551,7 @@ def _evidence(name, entry, r, mismatch, f) -> str:
             s.append(f"{imp['signal']} MAE {imp['mae_before']:.4g} -> {imp['mae_after']:.4g} {unit} on the fitted "
                      f"tests, {imp['heldout_mae_before']:.4g} -> {imp['heldout_mae_after']:.4g} {unit} held out.")
     else:
-        s.append("Not fitted (below the top candidates).")
+        s.append("Not fitted alone (below the top candidates).")
     return " ".join(s)
 
 

@@ -88,6 +88,39 @@ def test_a_concealed_valve_null_offset_is_found_modelled_and_accepted(tmp_path):
     assert (tmp_path / "ranking.png").exists() and (tmp_path / "report.md").exists()
 
 
+@pytest.mark.slow
+def test_a_second_effect_masked_by_the_first_is_scored_given_it_and_accepted_with_it(tmp_path):
+    """Vessel tests concealing a 0.05 V null offset and a 4 ms delay of the vessel pressure,
+    only the best-scored candidate fitted (top 1, no rival): the offset is accepted, the
+    others are scored again at its fit (step 4b), the delay comes first there, and is fitted
+    with the offset and accepted as the second effect, its delay within 30 % of the truth."""
+    from kneeid.diagnose import diagnose
+    from kneeid.protocols import orifice_protocols
+    from kneeid.rig import VirtualRig
+
+    keep = {"orifice_A_charge_5p4", "orifice_A_charge_7p0", "orifice_B_discharge_5p4", "orifice_A_discharge_4p6",
+            "orifice_B_charge_4p6", "orifice_B_discharge_7p0"}
+    protos = [p for p in orifice_protocols() if p.test_id in keep]
+    rec = VirtualRig(effects={"valve_null_offset": {"offset_V": 0.05},
+                              "sensor_delay": {"signal": "p_vessel", "delay_s": 0.004}},
+                     seed=6).record(protos, output_rate_hz=200.0)
+    rep = diagnose(rec, tmp_path, candidates=["valve_null_offset", "valve_leakage", "sensor_delay"], top=1, rivals=0,
+                   max_steps=6, candidate_steps=5, log=lambda s: None, plots=False)
+    [given] = rep["ranking_given"]
+    first = given["given"]
+    assert rep["conclusion"].split("+")[0] == first
+    second = "sensor_delay" if first == "valve_null_offset" else "valve_null_offset"
+    assert given["ranking"][0]["effect"] == second
+    assert rep["conclusion"] == f"{first}+{second}"
+    by = {f["effect"]: f for f in rep["findings"]}
+    assert by["sensor_delay"]["parameters"]["delay_s"][0] == pytest.approx(0.004, rel=0.3)  # p_vessel first
+    se = by["sensor_delay"]["uncertainty"]["delay_s_se"]
+    assert 0.0 < se[0] < 0.3 * 0.004 and all(np.isnan(v) for v in se[1:])  # only p_vessel recorded
+    assert by["valve_null_offset"]["parameters"]["offset_V"] == pytest.approx(0.05, rel=0.3)
+    assert by[second]["given"]["test"]["accepted"] and by[second]["given"]["test"]["cv_lr"] > by[second]["given"]["test"]["critical"]
+    assert "improvement" in by[first]
+
+
 def test_influence_check_takes_away_the_most_influential_tests_gain_only():
     """The cross-validated LR less its largest single-test share: the clean bundled data's
     valve leakage (one test 76.5 of 77.2, cross-validated 38.1 with the held-out tests) drops
@@ -143,11 +176,17 @@ def test_schur_score_is_the_loss_decrease_of_a_linear_problem(rng):
     blocks = [np.array([6]), np.array([7, 8]), np.array([9])]
     rss = lambda X: float(np.sum((X @ np.linalg.lstsq(X, y, rcond=None)[0] - y) ** 2))
     got = _schur_scores(A, g, nuis, blocks, np.zeros(10, bool))
-    for (stat, step, conf), cols in zip(got[:2], [E1, E2]):
+    for (stat, step, conf, df), cols in zip(got[:2], [E1, E2]):
         assert stat == pytest.approx(rss(N) - rss(np.hstack([N, cols])), rel=1e-6)
-        assert not conf
+        assert not conf and df == cols.shape[1]
     assert got[0][1][0] == pytest.approx(np.linalg.lstsq(np.hstack([N, E1]), y, rcond=None)[0][-1], rel=1e-6)
-    assert got[2][0] == 0.0 and got[2][2]                      # spanned by the nuisance: no credit
+    assert got[2][0] == 0.0 and got[2][2] and got[2][3] == 0  # spanned by the nuisance: no credit
+    # A block entry no residual depends on (a delay of an unrecorded signal) adds no degree
+    # of freedom and leaves the statistic as it was.
+    Jz = np.hstack([J, np.zeros((n, 1))])
+    Az, gz = Jz.T @ Jz, Jz.T @ r
+    [(stat_z, _, conf_z, df_z)] = _schur_scores(Az, gz, nuis, [np.array([6, 10])], np.zeros(11, bool))
+    assert df_z == 1 and not conf_z and stat_z == pytest.approx(got[0][0], rel=1e-9)
     # A magnitude >= 0 whose data want it negative scores 0 (active set).
     neg = _schur_scores(A, -g, nuis, blocks[:1], np.ones(10, bool))[0]
     assert neg[0] == 0.0

@@ -1305,8 +1305,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # The over-dispersion of this comparison's null, the first effect's fit, as the first
         # is judged with the nominal fit's: the nominal fit's includes the first effect's
         # misfit (measured on vessel tests concealing a 0.05 V null offset and a 4 ms delay:
-        # 2 L / n of the nominal fit 1 781, of the offset's fit 4.2, and the delay, which
-        # halved the loss, scored a train LR of 1.9).
+        # 2 L / n of the nominal fit 1 754, of the offset's fit 2.86, and the delay, which
+        # halved the loss, scored a train LR of 1.9 instead of 1 188).
         phi2 = max(2.0 * single["loss"] / max(n_train, 1), 1e-12) if np.isfinite(single["loss"]) else phi
         phi2_h = (max(2.0 * single["loss_held"] / max(n_held, 1), 1e-12)
                   if n_held and np.isfinite(single["loss_held"]) else phi_h)
@@ -1388,7 +1388,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             if f is None:  # scored given the first, fitted only with it
                 entry["parameters"] = entry["given"]["parameters"][n]
                 entry["uncertainty"] = _effect_stderr(fp["fitter"], fp["problem"], fp, n,
-                                                      phi * max(fp["correlation_train"], 1.0))
+                                                      second["overdispersion_train"] * max(fp["correlation_train"], 1.0))
         entry["evidence"] = _evidence(n, entry, r, mismatch, f)
         if fp is not None and second and n != second["given"]:
             r2 = next((q for g in given for q in g["ranking"] if q["effect"] == n), None)

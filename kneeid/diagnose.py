@@ -69,6 +69,9 @@ HELDOUT_STEPS = 8
 #: times the first three), each with the nuisance parameters re-fitted, magnitude held, before
 #: the best is released (:func:`profile_start`).
 PROFILE_FACTORS = (1.0, 2.0, 4.0, 8.0)
+#: Version of :func:`score_candidates` a kept ranking was made with (2: signed probes mirrored);
+#: a ranking kept by another is scored again.
+_SCORE_METHOD = 2
 SIGNAL_UNITS = {"p_vessel": "Pa", "p_A": "Pa", "p_B": "Pa", "x": "m", "F": "N"}
 
 
@@ -527,14 +530,14 @@ def _cached_ranking(path: Path | None, key: np.ndarray, candidates, compute, log
     key = [float(v) for v in np.asarray(key, float)]
     if path is not None and path.exists():
         doc = json.loads(path.read_text())
-        if doc.get("start") == key and doc.get("candidates") == list(candidates):
+        if doc.get("start") == key and doc.get("candidates") == list(candidates) and doc.get("method") == _SCORE_METHOD:
             # JSON keeps non-finite numbers as null; every field here is numeric, bool or str.
             nan = lambda v: [nan(x) for x in v] if isinstance(v, list) else (float("nan") if v is None else v)
             log(f"  resumed the ranking from {path}")
             return [{k: nan(v) for k, v in r.items()} for r in doc["ranking"]]
     ranking = compute()
     if path is not None:
-        _write_json(path, {"ranking": ranking, "candidates": list(candidates), "start": key})
+        _write_json(path, {"ranking": ranking, "candidates": list(candidates), "start": key, "method": _SCORE_METHOD})
     return ranking
 
 
@@ -740,11 +743,26 @@ def _schur_scores(A, g, nuis, blocks, nonneg, rcond: float = 1e-10):
     return out
 
 
+def _signed(name: str) -> bool:
+    """Whether a candidate has a signed parameter (``affine0``): its probe is one side of the
+    null, and an effect of the other sign can leave residuals its Jacobian there misses."""
+    return any(kind == "affine0" for kind, _ in LIBRARY[name].parameters.values())
+
+
 def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candidates, log=print,
                      hold_tables: bool = True) -> list[dict]:
     """Gauss-Newton (score) statistic of every candidate, from one Jacobian pass at the
     candidates' probe magnitudes and the residuals of the nominal fit (see the module doc);
-    no candidates, no ranking."""
+    no candidates, no ranking.
+
+    A candidate with a signed parameter is also scored from a second pass with its probe
+    mirrored about the null (the others at their probes), and keeps the larger statistic with
+    its p-value doubled (Bonferroni over the two sides; ``probe_side`` +1 or -1,
+    ``score_by_side`` each side's statistic). The probe
+    is where the Jacobian is taken, and an effect with a kink at its null is not linear across
+    it: a valve null offset of -12 mV scored from the +0.02 V probe, where the table entries
+    on the other side of the neutral command carry the flow, gave z = 2.3 and a step of
+    -0.43 mV, fifth, and was never fitted (held-back scenario, session 26)."""
     if not candidates:
         return []
     probe = {n: LIBRARY[n].probe for n in candidates}
@@ -754,51 +772,72 @@ def score_candidates(prob: _Problem, fitter: _Fitter, theta_nom, states, candida
     for n in candidates:
         nominal_idx[prob.effect_slices[n]] = False
     theta_probe[nominal_idx] = np.asarray(theta_nom)[nominal_idx]
+    signed = [n for n in candidates if _signed(n)]
+    points = [(+1, theta_probe)]
+    if signed:
+        th_m = theta_probe.copy()
+        for n in signed:
+            idx = prob.effect_slices[n]
+            th_m[idx] = 2.0 * np.asarray(theta_nom)[idx] - theta_probe[idx]
+        points.append((-1, th_m))
     lm = fitter.lm(tuple(candidates))
-    full_p = fitter.full(theta_probe, states, tuple(candidates))
     full_0 = fitter.full(theta_nom, states, tuple(candidates))
-    t0 = time.time()
-    f0, A, g = lm.normal_equations(full_p, prior=False, residual_at=full_0)
-    log(f"  score pass: {len(prob.names)} parameters + {lm.L} window states, {time.time() - t0:.1f} s")
-    for fl in lm.failures:
-        log(f"  score pass: the solve of {fl['window']} failed ({fl['solver']}); window left out")
     P = len(prob.names)
-    # Window-state prior (as in every fit) on the nuisance block.
-    A = A.copy()
-    loc = np.arange(P, P + lm.L)
-    A[loc, loc] += lm.prior_w
-    g = g.copy()
-    g[loc] += lm.prior_w * np.asarray(full_0)[P:]
-    eff_idx = np.concatenate([prob.effect_slices[n] for n in candidates])
-    nuis = np.setdiff1d(np.arange(P + lm.L), np.concatenate([eff_idx, fitter.held]))
-    # The valve tables are held, not treated as nuisance: with a free entry at every visited
-    # command, a table absorbs to first order anything that acts through the command or the
-    # flow (a null offset is a shift of the visited entries), and the score would credit no
-    # valve effect. The candidate fits re-estimate them; the held-out tests then separate real
-    # physics from table slack.
-    if hold_tables:
-        tables = np.asarray([i for i, nm in enumerate(prob.names) if nm.startswith("valve.")], int)
-        nuis = np.setdiff1d(nuis, tables)
-    # Nuisance parameters with no curvature (entries no window informs) are left out.
-    d = np.diag(A)
-    nuis = nuis[d[nuis] > 1e-12 * max(d.max(), 1e-300)]
     lower = prob.param.bounds()[0]
     n_res = fitter.n_residuals()
-    phi = max(2.0 * f0 / n_res, 1e-12)
-
-    scores = _schur_scores(A, g, nuis, [prob.effect_slices[n] for n in candidates], lower == 0.0)
+    eff_idx = np.concatenate([prob.effect_slices[n] for n in candidates])
+    by_side = {}
+    for side, th_p in points:
+        t0 = time.time()
+        f0, A, g = lm.normal_equations(fitter.full(th_p, states, tuple(candidates)), prior=False, residual_at=full_0)
+        log(f"  score pass{' (signed probes mirrored)' if side < 0 else ''}: {len(prob.names)} parameters + "
+            f"{lm.L} window states, {time.time() - t0:.1f} s")
+        for fl in lm.failures:
+            log(f"  score pass: the solve of {fl['window']} failed ({fl['solver']}); window left out")
+        # Window-state prior (as in every fit) on the nuisance block.
+        A = A.copy()
+        loc = np.arange(P, P + lm.L)
+        A[loc, loc] += lm.prior_w
+        g = g.copy()
+        g[loc] += lm.prior_w * np.asarray(full_0)[P:]
+        nuis = np.setdiff1d(np.arange(P + lm.L), np.concatenate([eff_idx, fitter.held]))
+        # The valve tables are held, not treated as nuisance: with a free entry at every
+        # visited command, a table absorbs to first order anything that acts through the
+        # command or the flow (a null offset is a shift of the visited entries), and the
+        # score would credit no valve effect. The candidate fits re-estimate them; the
+        # held-out tests then separate real physics from table slack.
+        if hold_tables:
+            tables = np.asarray([i for i, nm in enumerate(prob.names) if nm.startswith("valve.")], int)
+            nuis = np.setdiff1d(nuis, tables)
+        # Nuisance parameters with no curvature (entries no window informs) are left out.
+        d = np.diag(A)
+        nuis = nuis[d[nuis] > 1e-12 * max(d.max(), 1e-300)]
+        phi = max(2.0 * f0 / n_res, 1e-12)
+        names = candidates if side > 0 else signed
+        scores = _schur_scores(A, g, nuis, [prob.effect_slices[n] for n in names], lower == 0.0)
+        by_side[side] = (phi, dict(zip(names, scores)))
     out = []
-    for n, (stat, step_e, confounded, df) in zip(candidates, scores):
+    for n in candidates:
+        sides = [s for s in by_side if n in by_side[s][1]]
+        side = max(sides, key=lambda s: by_side[s][1][n][0])
+        phi, (stat, step_e, confounded, df) = by_side[side][0], by_side[side][1][n]
         idx = prob.effect_slices[n]
         k = max(df, 1)
         estimate = np.asarray(theta_nom)[idx] + step_e
         out.append({"effect": n, "score": stat, "score_quasi": stat / phi, "df": k,
-                    "p_value": _chi2_sf(stat / phi, k), "z": (stat / phi - k) / np.sqrt(2.0 * k),
-                    "confounded": confounded, "estimate": estimate.tolist()})
+                    "p_value": min(1.0, len(sides) * _chi2_sf(stat / phi, k)), "z": (stat / phi - k) / np.sqrt(2.0 * k),
+                    "confounded": confounded, "estimate": estimate.tolist(), "probe_side": side,
+                    "score_by_side": {str(s): by_side[s][1][n][0] for s in sides}})
     out.sort(key=lambda r: -r["z"])
     for rank, r in enumerate(out, 1):
         r["rank"] = rank
     return out
+
+
+def _log_ranking(ranking: list, log=print) -> None:
+    for r in ranking:
+        log(f"  {r['rank']:2d}. {r['effect']:30s} score {r['score']:12.1f}  z {r['z']:10.1f}  (df {r['df']})"
+            + ("  (mirrored probe)" if r.get("probe_side", 1) < 0 else ""))
 
 
 # ----------------------------------------------------------------------------- the pipeline
@@ -818,6 +857,12 @@ def fitted_candidates(ranking: list, top: int, rivals: int = 1) -> list:
     lead = set(LIBRARY[chosen[0]].regimes)
     extra = [r["effect"] for r in ranking[top:] if lead & set(LIBRARY[r["effect"]].regimes)]
     return chosen + extra[:max(rivals, 0)]
+
+
+def further_candidates(ranking: list, fitted, alpha: float) -> list:
+    """The candidates a diagnosis fits one at a time, in the ranking's order, where none of
+    the ``fitted`` ones is accepted: the others whose score test passes at ``alpha``."""
+    return [r["effect"] for r in ranking if r["effect"] not in set(fitted) and r["p_value"] < alpha]
 
 
 def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, over, steps: int,
@@ -934,7 +979,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     consider (default: every effect of the library that acts in a configuration the
     recording has). ``top``: candidates fitted in the order of their scores; ``rivals``: how
     many more are fitted among those that act in a regime of the best-scored one
-    (:func:`fitted_candidates`). ``cold``: each candidate is also fitted from the nominal
+    (:func:`fitted_candidates`); where none of these is accepted, the next candidates whose
+    score test passes at ``alpha`` are fitted one at a time until one is. ``cold``: each candidate is also fitted from the nominal
     fit's start and from the prior values it was made from (:func:`cold_start`,
     ``screen_steps`` held iterations per start, then ``max_steps``), and the better fit of the
     warm and the cold one kept."""
@@ -1029,8 +1075,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                               candidates, lambda: score_candidates(prob, fit_train, theta_nom, states, candidates, log=log),
                               log)
     _release_compiled()
-    for r in ranking:
-        log(f"  {r['rank']:2d}. {r['effect']:30s} score {r['score']:12.1f}  z {r['z']:10.1f}  (df {r['df']})")
+    _log_ranking(ranking, log)
 
     # 4. modelling --------------------------------------------------------------------
     log("step 4: fitting the top candidates, warm-started from the nominal fit")
@@ -1230,7 +1275,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             f"(left out one by one {lr_loo:.1f}; {lr_cv_robust:.1f} without its largest test)  (chi2 crit {crit:.1f}, "
             f"k {res['k']}){'' if res['resolved'] else ', magnitude below resolution'} -> "
             f"{'accepted' if res['accepted'] else 'rejected'}")
-        if out is not None:  # partial results of a long run are kept
+        if out is not None:  # partial results of a long run are kept (a candidate judged again replaces its entry)
+            done[:] = [d for d in done if d["combo"] != list(combo)]
             done.append({k: res[k] for k in ("combo", "loss", "loss_held", "loss_loo", "loss_effect_removed",
                                               "loss_held_effect_removed", "loss_loo_effect_removed", "k", "lr_train",
                                               "lr_held", "lr_loo", "lr_cv", "lr_cv_without_largest", "lr_train_independent",
@@ -1242,18 +1288,35 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,
                                                       "fits": done})
 
+    def judge_all():
+        # One null model for every candidate: of the nominal-model fits at hand (the control
+        # fit and each candidate's null refit), the one that fits the fitted tests best --
+        # chosen on them, not on the held-out tests. Each candidate judged against its own
+        # refit would be judged against a different (and often a worse) nominal model than
+        # its rivals.
+        finite_nulls = [m for m in nulls if np.isfinite(m["loss"]) and np.isfinite(m["loss_held"]) and m["r"] is not None]
+        best = min(finite_nulls or nulls[:1], key=lambda m: m["loss"])
+        log(f"  null model: the {best['model']} (loss {best['loss']:.1f}, held out {best['loss_held']:.1f})")
+        for n in chosen:
+            judge(fits[(n,)], best)
+        return best, [n for n in chosen if fits[(n,)]["accepted"]]
+
     for n in chosen:
         fits[(n,)] = fit_combo((n,))
-    # One null model for every candidate: of the nominal-model fits at hand (the control fit
-    # and each candidate's null refit), the one that fits the fitted tests best -- chosen on
-    # them, not on the held-out tests. Each candidate judged against its own refit would be
-    # judged against a different (and often a worse) nominal model than its rivals.
-    finite_nulls = [m for m in nulls if np.isfinite(m["loss"]) and np.isfinite(m["loss_held"]) and m["r"] is not None]
-    null = min(finite_nulls or nulls[:1], key=lambda m: m["loss"])
-    log(f"  null model: the {null['model']} (loss {null['loss']:.1f}, held out {null['loss_held']:.1f})")
-    for n in chosen:
-        judge(fits[(n,)], null)
-    acc = [n for n in chosen if fits[(n,)]["accepted"]]
+    null, acc = judge_all()
+    # Where none of them is accepted, the next candidates whose score test passes at alpha are
+    # fitted one at a time, in the order of their scores, until one is: the score is a
+    # linearisation, and an effect the nominal fit has largely absorbed can rank below
+    # candidates that only fit its remainder (measured on a rig with a -12 mV valve null
+    # offset: supply droop, tube dynamics and heat transfer ranked above it, all fitted and
+    # rejected; no candidate of a clean rig's ranking has passed the score test).
+    for n in further_candidates(ranking, chosen, alpha):
+        if acc:
+            break
+        log(f"  none accepted: fitting {n}, the next candidate whose score test passes at alpha = {alpha:g}")
+        chosen.append(n)
+        fits[(n,)] = fit_combo((n,))
+        null, acc = judge_all()
     acc.sort(key=lambda n: fits[(n,)]["criterion"])
     conclusion_effects = acc[:1]
 
@@ -1277,8 +1340,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                 lambda: score_candidates(cp2, tr2, th2, f1["states"], rest, log=log), log)
         del tr2
         _release_compiled()
-        for r in rank2:
-            log(f"  {r['rank']:2d}. {r['effect']:30s} score {r['score']:12.1f}  z {r['z']:10.1f}  (df {r['df']})")
+        _log_ranking(rank2, log)
         given.append({"given": first, "ranking": rank2})
         rank2_open = [r for r in rank2 if r["effect"] not in exclude]  # a pair already fitted is not refitted
         best = rank2_open[0] if rank2_open else None
@@ -1522,6 +1584,9 @@ def _evidence(name, entry, r, mismatch, f) -> str:
     hits = [m for m in mismatch if any(tag in m["regime"] for tag in cls.regimes)]
     s = [f"Ranked {r['rank']} by its Gauss-Newton score ({r['score']:.1f}, {r['df']} parameter(s), "
          f"z = {r['z']:.1f} after the over-dispersion of the nominal fit)."]
+    if r.get("probe_side", 1) < 0:
+        s.append("Its Jacobian was taken at the probe's mirror image, the other sign of its signed parameter, "
+                 "which scored higher than the probe (p-value doubled for the two sides).")
     if r.get("confounded"):
         s.append("On these tests its signature is absorbed by re-fitting the nominal parameters (or it points "
                  "the unphysical way), so the score gives it no credit.")
@@ -1651,7 +1716,8 @@ def run_diagnose_cli(args):
              plots=not args.no_plots)
 
 
-__all__ = ["diagnose", "diagnosis_split", "locate_mismatch", "regime", "score_candidates", "profile_start", "cold_start",
+__all__ = ["diagnose", "diagnosis_split", "locate_mismatch", "regime", "score_candidates", "further_candidates",
+           "profile_start", "cold_start",
            "null_refit",
            "correlation_factor", "report_markdown",
            "NOMINAL_GROUPS"]

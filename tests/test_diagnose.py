@@ -1,5 +1,7 @@
 """Diagnosis pipeline: split, regimes, mismatch location, tests; one end-to-end run (slow)."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -153,6 +155,19 @@ def test_the_best_scored_candidates_rival_in_its_regime_is_fitted_too():
     assert fitted_candidates(ranking[1:], 5) == order[1:] and fitted_candidates(ranking[1:], 3) == [
         "valve_leakage", "pressure_dependent_friction", "tube_dynamics", "presliding"]
     assert fitted_candidates([], 3) == []
+
+
+def test_further_candidates_are_those_not_fitted_whose_score_test_passes_in_ranking_order():
+    from kneeid.diagnose import further_candidates
+
+    ranking = [{"effect": n, "p_value": p} for n, p in (("supply_pressure_droop", 1e-30), ("tube_dynamics", 1e-20),
+                                                         ("heat_transfer", 1e-10), ("valve_null_offset", 2e-5),
+                                                         ("presliding", 0.2), ("valve_leakage", 1.5e-4))]
+    fitted = ["supply_pressure_droop", "tube_dynamics", "heat_transfer"]
+    assert further_candidates(ranking, fitted, 1e-3) == ["valve_null_offset", "valve_leakage"]
+    assert further_candidates(ranking, fitted, 1e-4) == ["valve_null_offset"]
+    assert further_candidates(ranking, [r["effect"] for r in ranking], 1.0) == []
+    assert further_candidates(ranking, fitted[:1], 1e-6) == ["tube_dynamics", "heat_transfer"]
 
 
 def test_schur_score_is_the_loss_decrease_of_a_linear_problem(rng):
@@ -313,6 +328,45 @@ def test_no_candidates_no_ranking():
     from kneeid.diagnose import score_candidates
 
     assert score_candidates(None, None, np.zeros(3), {}, []) == []
+
+
+@pytest.mark.parametrize("offset", [-0.03, 0.03])
+def test_a_signed_candidate_is_scored_from_both_sides_of_its_null(offset):
+    """``score_candidates``: a candidate with a signed parameter (the valve null offset, probe
+    +0.02 V) is also scored from its probe mirrored about the null and keeps the larger
+    statistic, p-value doubled; the side that wins is the concealed offset's sign, and so is
+    its linearised estimate (measured, seed 9: -0.03 V scored 1 603 from +0.02 V and 5 971
+    from -0.02 V, estimate -0.052 V; +0.03 V scored 14 026 and 188, estimate +0.017 V). An
+    unsigned candidate (valve leakage) is scored from its probe alone."""
+    from kneeid import thesis_circuit
+    from kneeid.diagnose import _Fitter, _problem, _theta_at, score_candidates
+    from kneeid.fit import _sigmas
+    from kneeid.protocols import orifice_protocols
+    from kneeid.rig import VirtualRig
+
+    protos = [p for p in orifice_protocols() if p.test_id in {"orifice_A_charge_5p4", "orifice_A_discharge_4p6"}]
+    rec = VirtualRig(effects={"valve_null_offset": {"offset_V": offset}}, seed=9).record(protos, output_rate_hz=200.0)
+    ids = list(rec.tests)
+    nom = _problem(thesis_circuit(), [])
+    tr_n = _Fitter(nom, rec, ids, _sigmas(rec, ids), 1.0)
+    th_c, st_c, _, _, _ = tr_n.run(_theta_at(nom, {}), {}, (), 10, lambda s: None)
+    names = ["valve_null_offset", "valve_leakage"]
+    prob = _problem(nom.param.unpack(th_c, nom.base), names)
+    tr = _Fitter(prob, rec, ids, _sigmas(rec, ids), 1.0)
+    lines = []
+    ranking = score_candidates(prob, tr, _theta_at(prob, {}), st_c, names, log=lines.append)
+    assert sum(line.startswith("  score pass") for line in lines) == 2
+    by = {r["effect"]: r for r in ranking}
+    off, leak = by["valve_null_offset"], by["valve_leakage"]
+    assert set(leak["score_by_side"]) == {"1"} and leak["probe_side"] == 1
+    assert set(off["score_by_side"]) == {"1", "-1"}
+    side = int(np.sign(offset))
+    assert off["probe_side"] == side
+    assert off["score_by_side"][str(side)] > 2.0 * off["score_by_side"][str(-side)]
+    assert off["score"] == off["score_by_side"][str(side)]
+    assert off["p_value"] == pytest.approx(min(1.0, 2.0 * _chi2_sf(off["score_quasi"], off["df"])), rel=1e-12)
+    assert 0.1 * abs(offset) < side * off["estimate"][0] < 3.0 * abs(offset)
+    assert [r["rank"] for r in ranking] == [1, 2]
 
 
 def test_pair_starts_combine_the_members_fits_by_name():
@@ -603,4 +657,9 @@ def test_the_ranking_is_resumed_only_from_the_same_nominal_fit_and_candidates(tm
     _cached_ranking(path, np.array([1.0, 0.3]), ["presliding"], lambda: compute(4.0), lambda s: None)
     _cached_ranking(path, np.array([1.0, 0.3]), ["presliding", "heat_transfer"], lambda: compute(5.0), lambda s: None)
     assert calls == [3.5, 4.0, 5.0]
+    # A ranking kept by another version of the score pass is scored again.
+    doc = json.loads(path.read_text())
+    path.write_text(json.dumps({k: v for k, v in doc.items() if k != "method"}))
+    _cached_ranking(path, np.array([1.0, 0.3]), ["presliding", "heat_transfer"], lambda: compute(6.0), lambda s: None)
+    assert calls == [3.5, 4.0, 5.0, 6.0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ranking.json"]

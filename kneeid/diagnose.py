@@ -678,6 +678,23 @@ def _chi2_quantile(p, k):
     return 0.5 * (lo + hi)
 
 
+def _truncated_solve(A, rcond: float = 1e-10):
+    """B -> A^+ B for a symmetric positive semi-definite ``A``: one eigendecomposition of the
+    Jacobi-scaled matrix, relative eigenvalues below ``rcond`` left out (directions the data
+    do not determine get no weight, not an unbounded one)."""
+    A = np.asarray(A, float)
+    dn = np.sqrt(np.maximum(np.diag(A), 1e-300))
+    w, V = np.linalg.eigh(0.5 * (A + A.T) / np.outer(dn, dn))
+    ok = w > rcond * max(w.max(initial=0.0), 1e-300)
+    V, w = V[:, ok], w[ok]
+
+    def solve(B):
+        Bs = np.asarray(B, float) / dn[:, None]
+        return (V @ ((V.T @ Bs) / w[:, None])) / dn[:, None]
+
+    return solve
+
+
 def _schur_scores(A, g, nuis, blocks, nonneg, rcond: float = 1e-10):
     """Score statistics s^T S^+ s of candidate blocks against a nuisance set, from the
     Gauss-Newton matrix ``A`` and gradient ``g`` of the loss at the null: s = g_e - A_en
@@ -695,15 +712,7 @@ def _schur_scores(A, g, nuis, blocks, nonneg, rcond: float = 1e-10):
     A = np.asarray(A, float)
     g = np.asarray(g, float)
     nuis = np.asarray(nuis, int)
-    dn = np.sqrt(np.maximum(np.diag(A)[nuis], 1e-300))
-    w, V = np.linalg.eigh(0.5 * (A[np.ix_(nuis, nuis)] + A[np.ix_(nuis, nuis)].T) / np.outer(dn, dn))
-    ok = w > rcond * max(w.max(initial=0.0), 1e-300)
-    V, w = V[:, ok], w[ok]
-
-    def nn_solve(B):
-        Bs = B / dn[:, None]
-        return (V @ ((V.T @ Bs) / w[:, None])) / dn[:, None]
-
+    nn_solve = _truncated_solve(A[np.ix_(nuis, nuis)], rcond)
     y = nn_solve(g[nuis][:, None])[:, 0]
     out = []
     for idx in blocks:
@@ -1555,25 +1564,38 @@ def _improvement(rec, before: dict, after: dict, held) -> dict:
 def _effect_stderr(fitter, prob, f, name, phi) -> dict:
     """Standard errors of the effect's parameters (SI) from the Gauss-Newton curvature at its
     fit (the window states marginalised, :func:`posterior_precision`'s J^T J, taken by the
-    leave-one-out prediction at the same point and reused), scaled by the over-dispersion,
-    conditional on the nominal parameters. An entry no fitted test informs (the delay of a
+    leave-one-out prediction at the same point and reused), scaled by the over-dispersion:
+    ``<field>_se`` conditional on the nominal parameters, ``<field>_se_marginal`` with the
+    re-estimated nominal parameters free (a pressure dependence trades against the friction
+    levels it multiplies, and the conditional error understates what the data leave open).
+    An entry no fitted test informs (the delay of a
     signal no test records) has no curvature: its standard error is nan, its value whatever
     the fit's start left it at."""
     try:
         H = posterior_precision(fitter, tuple(f["combo"]), f["theta"], f["states"])
         idx = prob.effect_slices[name]
         Hee = H[np.ix_(idx, idx)]
+        none = np.diag(Hee) <= 1e-12 * max(np.diag(Hee).max(initial=0.0), 1e-300)
         cov = np.linalg.pinv(Hee, rcond=1e-12) * phi
         se_theta = np.sqrt(np.maximum(np.diag(cov), 0.0))
-        se_theta[np.diag(Hee) <= 1e-12 * max(np.diag(Hee).max(initial=0.0), 1e-300)] = np.nan
+        se_theta[none] = np.nan
+        # Marginal: the nominal parameters the fit re-estimated free too (the Schur
+        # complement of their block), those pinned or no fitted test informs left out.
+        d = np.diag(H)
+        nuis = np.setdiff1d(np.flatnonzero((d < 1e10) & (d > 1e-12 * max(d[d < 1e10].max(initial=0.0), 1e-300))), idx)
+        S = Hee - H[np.ix_(idx, nuis)] @ _truncated_solve(H[np.ix_(nuis, nuis)])(H[np.ix_(nuis, idx)]) if len(nuis) else Hee
+        se_marg = np.sqrt(np.maximum(np.diag(np.linalg.pinv(0.5 * (S + S.T), rcond=1e-12) * phi), 0.0))
+        se_marg[none] = np.nan
     except Exception:  # noqa: BLE001 - an uncertainty is a report, never a failure
         return {}
     out, i = {}, 0
     cls = LIBRARY[name]
     for fld, (kind, scale) in cls.parameters.items():
         n = int(np.size(cls.null[fld]))
-        vals = se_theta[i:i + n] * (scale if kind != "log" else 1.0)
-        out[fld + ("_se" if kind != "log" else "_se_log")] = vals.tolist() if n > 1 else float(vals[0])
+        key = fld + ("_se" if kind != "log" else "_se_log")
+        for suffix, se in (("", se_theta), ("_marginal", se_marg)):
+            vals = se[i:i + n] * (scale if kind != "log" else 1.0)
+            out[key + suffix] = vals.tolist() if n > 1 else float(vals[0])
         i += n
     return out
 
@@ -1620,6 +1642,16 @@ def _evidence(name, entry, r, mismatch, f) -> str:
     return " ".join(s)
 
 
+def _fmt_parameter(name: str, value, uncertainty: dict) -> str:
+    """``name=value``, with +- the marginal standard error where the report has one."""
+    se = uncertainty.get(name + "_se_marginal")
+    val = np.round(value, 6) if not isinstance(value, list) else np.round(value, 4).tolist()
+    if se is None:
+        return f"{name}={val}"
+    se = np.round(np.asarray(se, float), 6 if np.ndim(se) == 0 else 4)
+    return f"{name}={val} +- {se if np.ndim(se) == 0 else se.tolist()}"
+
+
 def report_markdown(rep: dict) -> str:
     lines = [f"# Diagnosis of {rep['recording']}", "", f"**Conclusion: {rep['conclusion']}**", ""]
     lines += ["## Baseline (nominal fit)", "", "| signal | median MAE |", "|---|---|"]
@@ -1631,8 +1663,7 @@ def report_markdown(rep: dict) -> str:
         lines.append(f"| {m['test']} | {m['signal']} | {m['t_start']:.2f}-{m['t_end']:.2f} | {m['regime']} | {m['score']:.1f} |")
     lines += ["", "## Candidates", "", "| rank | effect | score | accepted | parameters |", "|---|---|---|---|---|"]
     for f in rep["findings"]:
-        pars = ", ".join(f"{k}={np.round(v, 6) if not isinstance(v, list) else np.round(v, 4).tolist()}"
-                         for k, v in f.get("parameters", {}).items())
+        pars = ", ".join(_fmt_parameter(k, v, f.get("uncertainty", {})) for k, v in f.get("parameters", {}).items())
         lines.append(f"| {f['rank']} | {f['effect']} | {f.get('score', float('nan')):.1f} | {f['accepted']} | {pars} |")
     lines += ["", "## Evidence", ""]
     for f in rep["findings"]:

@@ -663,3 +663,28 @@ def test_the_ranking_is_resumed_only_from_the_same_nominal_fit_and_candidates(tm
     _cached_ranking(path, np.array([1.0, 0.3]), ["presliding", "heat_transfer"], lambda: compute(6.0), lambda s: None)
     assert calls == [3.5, 4.0, 5.0, 6.0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ranking.json"]
+
+
+def test_effect_standard_errors_conditional_and_marginal(monkeypatch):
+    """``_effect_stderr``: the conditional error is 1 / H_ee, the marginal one 1 / (H_ee -
+    H_en H_nn^-1 H_ne) over the informed, unpinned nuisance entries, both times the
+    over-dispersion and in SI units (valve null offset: theta = offset / 0.1 V)."""
+    import types
+
+    import kneeid.diagnose as D
+
+    a, b, c, phi = 4.0, 2.0, 2.5, 3.0
+    H = np.zeros((4, 4))
+    H[np.ix_([0, 1], [0, 1])] = [[a, c], [c, b]]
+    H[2, 2] = D._PIN                  # pinned: held exactly, no share in the marginal
+    H[0, 2] = H[2, 0] = 0.0           # (a pinned entry's couplings are zeroed by posterior_precision)
+    monkeypatch.setattr(D, "posterior_precision", lambda *args, **kw: H)   # entry 3: no curvature
+    prob = types.SimpleNamespace(effect_slices={"valve_null_offset": np.array([0])})
+    out = D._effect_stderr(None, prob, {"combo": ["valve_null_offset"], "theta": None, "states": {}},
+                           "valve_null_offset", phi)
+    assert out["offset_V_se"] == pytest.approx(0.1 * np.sqrt(phi / a), rel=1e-10)
+    assert out["offset_V_se_marginal"] == pytest.approx(0.1 * np.sqrt(phi / (a - c * c / b)), rel=1e-10)
+    assert out["offset_V_se_marginal"] > 1.5 * out["offset_V_se"]
+    line = D._fmt_parameter("offset_V", 0.0123, out)
+    assert line.startswith("offset_V=0.0123 +- ") and float(line.split("+- ")[1]) == pytest.approx(
+        out["offset_V_se_marginal"], abs=1e-6)

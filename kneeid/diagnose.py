@@ -593,7 +593,7 @@ def correlation_factor(r_alt: list, r_null: list, huber: float | None = HUBER) -
     return float(num / (phi * den)) if phi > 0 else 1.0
 
 
-def null_refit(tr: _Fitter, cp: _Problem, combo, theta, states, steps: int, log=print) -> tuple:
+def null_refit(tr: _Fitter, cp: _Problem, combo, theta, states, steps: int, log=print, keep=()) -> tuple:
     """The nominal model's best point near a candidate's fit: (theta, states) with the
     candidates ``combo`` at their null and the nuisance parameters (and window states) first
     moved by the Gauss-Newton projection of the effect onto them -- d_n = -A_nn^-1 A_ne d_e at
@@ -602,8 +602,10 @@ def null_refit(tr: _Fitter, cp: _Problem, combo, theta, states, steps: int, log=
     Setting the effect to its null with the nuisance where the candidate's fit left them
     credits the effect with whatever the nuisance moved to compensate for it; measured on
     the bundled (null) recording, a 7-node position table fitted a uniform 0.5 % friction
-    scale and its removal raised the loss from 18 846 to 20 607."""
-    lm = tr.lm(tuple(combo))
+    scale and its removal raised the loss from 18 846 to 20 607. ``keep``: effects of the fit
+    that stay (at their fitted values, trained in the re-fit, and part of the nuisance the
+    projection moves): the first effect re-fitted from a pair's fit without the second."""
+    lm = tr.lm(tuple(keep) + tuple(n for n in combo if n not in keep))
     P = len(cp.names)
     th = np.asarray(theta, float).copy()
     full = np.array(tr.full(th, states, tuple(combo)))
@@ -636,7 +638,7 @@ def null_refit(tr: _Fitter, cp: _Problem, combo, theta, states, steps: int, log=
     th0 = full[:P]
     st0 = dict(zip(lm.local_names, full[P:].tolist()))
     if steps > 0:
-        th0, st0, _, _, _ = tr.run(th0, st0, (), steps, log)
+        th0, st0, _, _, _ = tr.run(th0, st0, tuple(keep), steps, log)
     return th0, st0
 
 
@@ -1173,14 +1175,17 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 k_best = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
                 th0, st0 = starts[k_best]
             th, st, _, _, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: log("    " + s))
-            # The null model re-fitted from the candidate's fit (see below).
-            return [(th, st), null_refit(tr, cp, combo, th, st, drop_steps, lambda s: log("    drop: " + s))]
+            # The null model re-fitted from the candidate's fit (see below), and the first
+            # effect alone re-fitted from it (the second's null for its test, second_effect).
+            return [(th, st), null_refit(tr, cp, combo, th, st, drop_steps, lambda s: log("    drop: " + s)),
+                    null_refit(tr, cp, combo[1:], th, st, drop_steps, lambda s: log(f"    {combo[0]} alone: " + s),
+                               keep=combo[:1])]
 
         kept = out / "fits" / ("+".join(combo) + ".npz") if out is not None else None
         key = np.concatenate([th_c, [candidate_steps, profile_steps, drop_steps]]
                              + ([[max_steps, screen_steps, float(cold), len(theta_starts)]] if len(combo) == 1 else [])
                              + ([fits[(m,)]["theta"] if (m,) in fits else np.asarray(estimates[m], float)
-                                 for m in combo] if len(combo) > 1 else []))
+                                 for m in combo] + [[2.0]] if len(combo) > 1 else []))  # 2: with the first alone
         [(th, st), (th_null, st_null), *more_nulls] = _cached(kept, key, fit, log)
         if not profile and kept is not None and kept.with_suffix(".profile.json").exists():
             doc = json.loads(kept.with_suffix(".profile.json").read_text())
@@ -1194,21 +1199,27 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # and its projection onto the nuisance parameters taken over by them (null_refit): a
         # candidate fit also moves the nuisance parameters (and runs more iterations than the
         # control fit); a gain that stays when the effect itself is removed is not the effect's.
-        def null_model(label, th_0, st_0, L_0=None):
-            L_0 = tr.loss(th_0, st_0, (), over=ref) if L_0 is None else L_0
-            loo_0 = loo_losses(tr, (), th_0, st_0, over=ref)
-            Lh_0, sh_0, thh_0 = (held_fitter.heldout_fit(th_0, (), over=ref_h, prior=posterior_precision(tr, (), th_0, st_0))
+        def null_model(label, th_0, st_0, L_0=None, free=()):
+            free = tuple(free)
+            L_0 = tr.loss(th_0, st_0, free, over=ref) if L_0 is None else L_0
+            loo_0 = loo_losses(tr, free, th_0, st_0, over=ref, pin=free)
+            Lh_0, sh_0, thh_0 = (held_fitter.heldout_fit(th_0, free, over=ref_h,
+                                                         prior=posterior_precision(tr, free, th_0, st_0, pin=free))
                                  if held else (L_held_ctrl, {}, th_0))
             ok = np.isfinite(L_0) and np.isfinite(Lh_0) and np.isfinite(sum(loo_0.values()))
             return {"model": label, "loss": L_0, "loss_held": Lh_0, "loss_loo": sum(loo_0.values()), "loo": loo_0,
-                    "r": tr.residual_blocks(th_0, st_0, (), over=ref) if ok else None,
-                    "r_held": held_fitter.residual_blocks(thh_0, sh_0, (), over=ref_h) if held and ok else None}
+                    "r": tr.residual_blocks(th_0, st_0, free, over=ref) if ok else None,
+                    "r_held": held_fitter.residual_blocks(thh_0, sh_0, free, over=ref_h) if held and ok else None}
 
         drop = null_model("nominal re-fitted from the " + "+".join(combo) + " fit", th_null, st_null)
         L_drop, Lh_drop, D_drop = drop["loss"], drop["loss_held"], drop["loss_loo"]
         # The nominal model re-fitted from the other start's fit: a null only where it fits
         # the training tests better than this one (the null model is the best on them).
-        extra = []
+        extra, first_alone = [], None
+        if len(combo) > 1 and more_nulls:  # a pair: its first effect alone, re-fitted from the pair's fit
+            (th_1, st_1), more_nulls = more_nulls[0], more_nulls[1:]
+            first_alone = null_model(f"{combo[0]} re-fitted from the {'+'.join(combo)} fit", th_1, st_1,
+                                     free=combo[:1])
         for th_o, st_o in more_nulls:
             L_o = tr.loss(th_o, st_o, (), over=ref)
             if np.isfinite(L_o) and L_o < L_drop:
@@ -1240,7 +1251,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                "r": tr.residual_blocks(th, st, tuple(combo), over=ref) if finite else None,
                "r_held": (held_fitter.residual_blocks(thh, sh, tuple(combo), over=ref_h) if held and finite else None),
                "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile],
-               "cold_start": screen, "origin": origin}
+               "cold_start": screen, "origin": origin, "first_alone": first_alone}
         if len(combo) == 1:  # the null model is chosen among these before any pair is fitted
             nulls.extend([drop] + extra)
         log(f"  {'+'.join(combo):40s} loss {L:.1f} (control {L_ctrl:.1f}, effect removed {L_drop:.1f}); "
@@ -1365,6 +1376,20 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         fits[pair] = fit_combo(pair)
         judge(fits[pair], null)
         single = fits[(pair[0],)]
+        # The first effect's fit the second is tested against: its own, or the first re-fitted
+        # from the pair's fit with the second set to its null and its projection onto the
+        # nuisance parameters handed to them (null_refit), whichever fits the fitted tests
+        # better, as a single effect is tested against the nominal model re-fitted from its
+        # fit: a gain the nuisance parameters can carry is not the second effect's (measured
+        # on a rig with a 30 ms frictional lag: a 7-node position table fitted a uniform
+        # +24 % friction scale with the lag and passed as a second effect, train LR 153.8).
+        alone = fits[pair].get("first_alone")
+        if (alone is not None and alone["r"] is not None and np.isfinite(alone["loss"])
+                and np.isfinite(alone["loss_held"]) and alone["loss"] < single["loss"]):
+            log(f"  second effect tested against the {alone['model']} (loss {alone['loss']:.1f}, held out "
+                f"{alone['loss_held']:.1f}; {pair[0]}'s own fit {single['loss']:.1f}, {single['loss_held']:.1f})")
+            single = {**single, **{k: alone[k] for k in ("loss", "loss_held", "loo", "r", "r_held")},
+                      "model": alone["model"]}
         k2 = fits[pair]["k"] - single["k"]
         crit2 = _chi2_quantile(1.0 - alpha, k2)
         fp = fits[pair]
@@ -1394,7 +1419,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         return {"effects": list(pair), "train_lr": lr2, "heldout_lr": lr2_h, "cv_lr": lr2_cv,
                 "cv_lr_without_largest_test": lr2_cv_robust, "critical": crit2, "df": k2, "alpha": alpha,
                 "correlation_train": tau2, "correlation_heldout": tau2_h, "overdispersion_train": phi2,
-                "overdispersion_heldout": phi2_h, "given": pair[0], "accepted": ok}
+                "overdispersion_heldout": phi2_h, "given": pair[0],
+                "null_model": single.get("model", f"{pair[0]}'s own fit"), "accepted": ok}
 
     # The best two accepted alone are fitted together; where that leaves one effect, the
     # others are scored again given it (step 4b) and the best fitted with it.

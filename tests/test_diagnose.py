@@ -521,6 +521,50 @@ def test_null_refit_hands_an_effect_the_nominal_model_can_express_back_to_the_nu
     assert L2 < 1.1 * L
 
 
+def test_the_first_effect_refitted_from_a_pairs_fit_keeps_it_and_hands_the_second_to_the_nuisance():
+    """``null_refit(..., keep=(first,))``: from a pair's point -- a frictional lag and a
+    uniform position table that, with the Stribeck levels divided by 1.1, is a friction scale
+    the nuisance represents -- the second is set to its null, its projection handed to the
+    nuisance and the first, and the first is trained in the re-fit, which fits at least about
+    as well as the pair's point: the second effect's test is then made against that fit, not
+    against the first's own (second_effect). Measured: the point 6 076, the second dropped
+    with nothing re-fitted 20 943, the first re-fitted (3 iterations) 1 103."""
+    import equinox as eqx
+
+    from kneeid import thesis_circuit
+    from kneeid.diagnose import _Fitter, _problem, _theta_at, null_refit
+    from kneeid.fit import _sigmas
+    from kneeid.protocols import friction_protocols
+    from kneeid.rig import VirtualRig
+
+    protos = [p for p in friction_protocols() if p.test_id == "friction_07"]
+    rec = VirtualRig(effects={"frictional_lag": {"tau_s": 0.02}}, seed=3).record(protos, output_rate_hz=100.0)
+    ids = list(rec.tests)
+    first, second = "frictional_lag", "position_dependent_friction"
+    c0 = thesis_circuit()
+    scaled = c0
+    for br in ("positive", "negative"):
+        for f in ("F_sf", "F_cf", "C_vf"):
+            scaled = eqx.tree_at(lambda c: getattr(getattr(c.friction, br), f), scaled,
+                                 getattr(getattr(c0.friction, br), f) / 1.1)
+    prob = _problem(scaled, [first, second])
+    tr = _Fitter(prob, rec, ids, _sigmas(rec, ids), 1.0)
+    pair = (first, second)
+    th = _theta_at(prob, {first: {"tau_s": 0.01}, second: {"c": [0.1] * 7}})
+    L = tr.loss(th, {}, pair)
+    tr.lm(pair).normal_equations(tr.full(th, {}, pair))            # the linearisation at the point
+    naive = th.copy()
+    naive[prob.effect_slices[second]] = _theta_at(prob, {})[prob.effect_slices[second]]
+    L_naive = tr.loss(naive, {}, (first,))
+    th1, st1 = null_refit(tr, prob, (second,), th, {}, 3, lambda s: None, keep=(first,))
+    i1, i2 = prob.effect_slices[first], prob.effect_slices[second]
+    assert np.allclose(th1[i2], _theta_at(prob, {})[i2], rtol=0.0, atol=1e-8)  # the second at its null (pinned)
+    assert abs(th1[i1][0] - th[i1][0]) > 1e-3                      # the first trained
+    L1 = tr.loss(th1, st1, (first,))
+    assert L_naive > 1.5 * L
+    assert L1 < 1.05 * L
+
+
 def test_heldout_prediction_refits_what_the_fitted_tests_leave_undetermined():
     """Two vessel tests fitted (A charging at 7.0 and 7.4 V), one held out (7.2 V): the held
     test's table node (A_inlet at 7.2 V) is one no fitted window visits, the vessel pressure

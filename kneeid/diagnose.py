@@ -991,7 +991,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     recording has). ``top``: candidates fitted in the order of their scores; ``rivals``: how
     many more are fitted among those that act in a regime of the best-scored one
     (:func:`fitted_candidates`); where none of these is accepted, the next candidates whose
-    score test passes at ``alpha`` are fitted one at a time until one is. ``cold``: each candidate is also fitted from the nominal
+    score test passes at ``alpha`` are fitted one at a time until one is
+    (:func:`further_candidates`). ``cold``: each candidate is also fitted from the nominal
     fit's start and from the prior values it was made from (:func:`cold_start`,
     ``screen_steps`` held iterations per start, then ``max_steps``), and the better fit of the
     warm and the cold one kept."""

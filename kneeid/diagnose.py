@@ -1381,9 +1381,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # from the pair's fit with the second set to its null and its projection onto the
         # nuisance parameters handed to them (null_refit), whichever fits the fitted tests
         # better, as a single effect is tested against the nominal model re-fitted from its
-        # fit: a gain the nuisance parameters can carry is not the second effect's (measured
-        # on a rig with a 30 ms frictional lag: a 7-node position table fitted a uniform
-        # +24 % friction scale with the lag and passed as a second effect, train LR 153.8).
+        # fit: a gain the nuisance parameters can carry is not the second effect's. (On a rig
+        # with a 30 ms frictional lag a 7-node position table fitted a uniform +24 % friction
+        # scale with the lag, train LR 153.8 against the lag's own fit; the lag re-fitted from
+        # the pair's fit reached 4 998.7 against the own fit's 4 916.2, so that verdict stood.)
         alone = fits[pair].get("first_alone")
         if (alone is not None and alone["r"] is not None and np.isfinite(alone["loss"])
                 and np.isfinite(alone["loss_held"]) and alone["loss"] < single["loss"]):

@@ -65,10 +65,10 @@ NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.beta", "friction", "cylinder.
 _PIN = 1e12
 #: LM iterations of a held-out prediction (window states and the parameters its prior frees).
 HELDOUT_STEPS = 8
-#: Start of a candidate's fit: its probe magnitude times these factors (and its score estimate
-#: times the first three), each with the nuisance parameters re-fitted, magnitude held, before
-#: the best is released (:func:`profile_start`).
-PROFILE_FACTORS = (1.0, 2.0, 4.0, 8.0)
+#: Start of a candidate's fit: its probe magnitude and its score estimate times these factors,
+#: walked while the loss falls, each with the nuisance parameters re-fitted, magnitude held,
+#: before the best is released (:func:`profile_start`).
+PROFILE_FACTORS = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)
 #: Version of :func:`score_candidates` a kept ranking was made with (2: signed probes mirrored);
 #: a ranking kept by another is scored again.
 _SCORE_METHOD = 2
@@ -887,9 +887,10 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     frictional lag into the Stribeck curve, say), so at those values the effect at its true
     magnitude makes the fit worse and a local search from a small probe stays small (measured
     on a 30 ms lag: 6 steps from 10 ms -> 5 ms). So the magnitude is walked along two rays from
-    the null -- the library probe's (x 1, 2, 4, 8) and the score step's linearised ``estimate``
-    (theta of the candidate's entries; x 1, 2, 4) -- each point with the nuisance parameters
-    re-fitted for up to ``steps`` LM iterations with the magnitude held, warm-started from the
+    the null -- the library probe's and the score step's linearised ``estimate`` (theta of the
+    candidate's entries), each times 1, 2, 4, ... 64 (``PROFILE_FACTORS``) -- each point with
+    the nuisance parameters re-fitted for up to ``steps`` LM iterations with the magnitude
+    held, warm-started from the
     previous point of its ray (continuation: re-fitting from the nominal values at every point
     needs many more iterations; measured on a pressure-dependent friction at kappa 0.1, 2 held
     iterations from the nominal values left the loss at 2.4x the null's, 9 took it 10 % below).
@@ -898,7 +899,10 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     had it. A ray whose first point is worse than the null still walks on while its loss falls:
     a magnitude shape that hurts at the probe can fit far better further out (measured on the
     presliding scenario: phi 0.3 loss 19 326, 0.6 17 047, the null 11 423; the rule before
-    stopped at 0.6). Losses are over the windows ``over``."""
+    stopped at 0.6). A ray that still falls walks on to x 64: the estimate linearises at the
+    null and can fall far short (measured on a -12 mV null offset: the estimate -0.85 mV, x 1,
+    2, 4 losses 36 392, 36 110, 35 548, still falling where a cap at x 4 stopped it, the fit
+    -11.2 mV). Losses are over the windows ``over``."""
     cls = LIBRARY[name]
     idx = cp.effect_slices[name]
     lo, hi = cp.param.bounds()
@@ -915,7 +919,7 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     profile = [point("null", th_null, states)]
     rays = [("probe", _theta_at(cp, {name: cls.probe})[idx] - th_null[idx], PROFILE_FACTORS),
             ("score estimate", np.clip(np.asarray(estimate, float), lo[idx], hi[idx]) - th_null[idx],
-             PROFILE_FACTORS[:3])]
+             PROFILE_FACTORS)]
     for ray, direction, factors in rays:
         if not np.any(direction):
             continue

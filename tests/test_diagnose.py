@@ -244,8 +244,10 @@ def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_ris
     step) the concealed 0.03 V offset makes the first point better than the null and the walk
     stops once the loss rises (by 0.08 V at the latest, never 0.16 V); a wrong-signed
     score estimate's ray is worse than the null throughout and walks on only while its loss
-    falls (measured: null 2.8e5, probe x 1 1.2e5, x 2 1.2e5 (stop); estimate x 1 3.8e5,
-    x 2 3.0e5, ...)."""
+    falls (measured: null 2.8e5, probe x 1 1.2e5, x 2 1.2e5 (stop); estimate x 1 3.6e5,
+    x 2 3.0e5, x 4 3.4e5 (stop)); a right-signed estimate of 2 mV, far short, walks on past
+    x 4 while its loss falls (measured: 2.6e5, 2.4e5, 2.0e5, 1.3e5, x 16 5.0e4, x 32 6.4e5
+    (stop))."""
     from kneeid import thesis_circuit
     from kneeid.diagnose import _Fitter, _problem, _theta_at, profile_start
     from kneeid.fit import _sigmas
@@ -270,7 +272,7 @@ def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_ris
     probe = [lab for lab in labels if lab.startswith("probe")]
     assert probe[:2] == ["probe x 1", "probe x 2"] and "probe x 8" not in probe
     assert by["probe x 1"]["loss"] < 0.5 * by["null"]["loss"]
-    for ray, n_factors in (("probe", 4), ("score estimate", 3)):
+    for ray, n_factors in (("probe", 7), ("score estimate", 7)):
         losses = [by[lab]["loss"] for lab in labels if lab.startswith(ray)]
         assert all(b <= a for a, b in zip(losses[:-2], losses[1:-1]))     # walked on while it fell
         assert len(losses) == n_factors or losses[-1] > losses[-2]         # stopped: the loss rose
@@ -281,6 +283,14 @@ def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_ris
     assert est[:2] == ["score estimate x 1", "score estimate x 2"]
     assert min(by[lab]["loss"] for lab in est) > by["null"]["loss"]
     best = min(prof, key=lambda p: p["loss"])
+    assert 0.015 <= best["parameters"]["offset_V"] <= 0.045
+    # A right-signed estimate far short of the offset walks on past x 4 while its loss falls.
+    short = _theta_at(prob, {name: {"offset_V": 0.002}})[prob.effect_slices[name]]
+    prof = profile_start(tr, prob, name, st_c, short, None, 2, log=lambda s: None)
+    est = [p for p in prof if p["start"].startswith("score estimate")]
+    assert [p["start"] for p in est[:4]] == [f"score estimate x {f}" for f in (1, 2, 4, 8)]
+    assert all(b["loss"] < a["loss"] for a, b in zip(est[:4], est[1:4]))
+    best = min(est, key=lambda p: p["loss"])
     assert 0.015 <= best["parameters"]["offset_V"] <= 0.045
 
 

@@ -1187,7 +1187,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                keep=combo[:1])]
 
         kept = out / "fits" / ("+".join(combo) + ".npz") if out is not None else None
-        key = np.concatenate([th_c, [candidate_steps, profile_steps, drop_steps]]
+        key = np.concatenate([th_c, [candidate_steps, profile_steps, drop_steps, PROFILE_FACTORS[-1]]]
                              + ([[max_steps, screen_steps, float(cold), len(theta_starts)]] if len(combo) == 1 else [])
                              + ([fits[(m,)]["theta"] if (m,) in fits else np.asarray(estimates[m], float)
                                  for m in combo] + [[2.0]] if len(combo) > 1 else []))  # 2: with the first alone

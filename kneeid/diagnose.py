@@ -1386,9 +1386,14 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # nuisance parameters handed to them (null_refit), whichever fits the fitted tests
         # better, as a single effect is tested against the nominal model re-fitted from its
         # fit: a gain the nuisance parameters can carry is not the second effect's. (On a rig
-        # with a 30 ms frictional lag a 7-node position table fitted a uniform +24 % friction
-        # scale with the lag, train LR 153.8 against the lag's own fit; the lag re-fitted from
-        # the pair's fit reached 4 998.7 against the own fit's 4 916.2, so that verdict stood.)
+        # with a 30 ms second-order frictional lag a 7-node position table fitted a +24 %
+        # friction scale with the lag, train LR 153.8 against the lag's own fit; the lag
+        # re-fitted from the pair's fit reached 4 998.7 against the own fit's 4 916.2, so that
+        # verdict stood. The uniform part is the Stribeck levels' exactly -- moved onto them,
+        # the pair's loss 4 342.06 stays 4 342.06 -- and the gain is the nodes' +-1.3 %
+        # spread: without it 5 381.9. On a 2 Hz sine x and v are in quadrature, so a friction
+        # that varies along the stroke also differs between acceleration and deceleration,
+        # as a lag's does: it patches the first-order candidate's form.)
         alone = fits[pair].get("first_alone")
         if (alone is not None and alone["r"] is not None and np.isfinite(alone["loss"])
                 and np.isfinite(alone["loss_held"]) and alone["loss"] < single["loss"]):

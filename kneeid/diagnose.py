@@ -890,10 +890,10 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     the null -- the library probe's and the score step's linearised ``estimate`` (theta of the
     candidate's entries), each times 1, 2, 4, ... 64 (``PROFILE_FACTORS``) -- each point with
     the nuisance parameters re-fitted for up to ``steps`` LM iterations with the magnitude
-    held, warm-started from the
-    previous point of its ray (continuation: re-fitting from the nominal values at every point
-    needs many more iterations; measured on a pressure-dependent friction at kappa 0.1, 2 held
-    iterations from the nominal values left the loss at 2.4x the null's, 9 took it 10 % below).
+    held, warm-started from the previous point of its ray (continuation: re-fitting from the
+    nominal values at every point needs many more iterations; measured on a
+    pressure-dependent friction at kappa 0.1, 2 held iterations from the nominal values left
+    the loss at 2.4x the null's, 9 took it 10 % below).
     Beyond its first point a ray stops at the first point worse than the previous one (the
     profile has turned up), and where the bounds leave the magnitude where the previous point
     had it. A ray whose first point is worse than the null still walks on while its loss falls:

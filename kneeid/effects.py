@@ -22,7 +22,7 @@ and :meth:`~AbstractEffect.state_rate` for the effect's own states. Every candid
 the nominal model at its ``null`` parameters; its ``probe`` is a small, physically plausible
 magnitude at which the diagnosis evaluates the Gauss-Newton score (several candidates have a
 vanishing derivative exactly at the null, e.g. a lag of a held command). The candidates are
-deliberately simple and generic (first-order lags, linear conductances, a Dahl element, a
+deliberately simple and generic (first- and second-order lags, linear conductances, a Dahl element, a
 position table): they are not the virtual rig's truth models.
 
 A lag written as a state needs a time constant; ``_TAU_FLOOR`` (0.2 ms, 1/50 of the 10 ms
@@ -321,46 +321,102 @@ class PositionDependentFriction(AbstractEffect):
         return 1.0 + interp_c1(ctx["x"], grid, self.c, corner=0.1 * (grid[1] - grid[0]))
 
 
+def _second_order_response(a, b, t):
+    """State-transition matrix exp(A t) = [[phi11, phi12], [phi21, phi22]] of the spool's
+    error dynamics b e'' + a e' + e = 0 (state (e, e'), A = [[0, 1], [-1/b, -a/b]]),
+    elementwise in t >= 0.
+
+    Three branches, each evaluated on safe inputs so that the unselected ones give finite
+    values and gradients: overdamped (a^2 > 4 b) from the two real poles p1 (slow) and p2,
+    both exponents <= 0 (no overflow of cosh) and written in the ratio p1 / p2 = 4 b / (a +
+    sqrt(a^2 - 4 b))^2, so that b -> 0 (a first-order lag, p2 -> -inf) is smooth; underdamped
+    from e^{-mu t} (cos, sin), mu = a / (2 b); and, where the half-difference of the poles
+    times t is below 1e-2 (about critical damping), the series of cosh(d t) and sinh(d t) / d
+    in q = d^2 t^2 to q^2 (truncation ~ q^3 / 720 < 1e-15)."""
+    r = a * a - 4.0 * b
+    q = r * t * t / (4.0 * b * b)
+    series = jnp.abs(q) < 1e-4
+    over = (r > 0) & ~series
+    under = (r < 0) & ~series
+    # Overdamped: p1 = -2 / (a + sqrt r) without cancellation, p2 = -(a + sqrt r) / (2 b).
+    sr = jnp.sqrt(jnp.where(r > 0, r, a * a))
+    rho = 4.0 * b / (a + sr) ** 2
+    t_o = jnp.where(over, t, 0.0)
+    e1, e2 = jnp.exp(-2.0 * t_o / (a + sr)), jnp.exp(-(a + sr) * t_o / (2.0 * b))
+    half = (a + sr) / (2.0 * sr)  # 1 / (1 - rho)
+    over_phi = ((e1 - rho * e2) * half, b * (e1 - e2) / sr, -(e1 - e2) / sr, (e2 - rho * e1) * half)
+    # Underdamped (damped frequency g = sqrt(-r) / (2 b)) and near-critical: exp(A t) =
+    # e^{-mu t} [C I + S (A + mu I)], C = cos(g t) or the series of cosh, S = sin(g t) / g or sinh's.
+    mu = a / (2.0 * b)
+    decay = jnp.exp(-mu * t)
+    g = jnp.sqrt(jnp.where(r < 0, -r, 4.0 * b)) / (2.0 * b)
+    t_u = jnp.where(under, t, 0.0)
+    q_s = jnp.where(series, q, 0.0)
+    cc = jnp.where(under, jnp.cos(g * t_u), 1.0 + q_s / 2.0 + q_s * q_s / 24.0)
+    ss = jnp.where(under, jnp.sin(g * t_u) / g, t * (1.0 + q_s / 6.0 + q_s * q_s / 120.0))
+    osc_phi = (decay * (cc + mu * ss), decay * ss, -decay * ss / b, decay * (cc - mu * ss))
+    return tuple(jnp.where(over, o, s) for o, s in zip(over_phi, osc_phi))
+
+
 class ValveSpoolDynamics(AbstractEffect):
-    """Spool lag: the tables are read at a command u_s that follows the held command through a
-    first-order lag of time constant ``tau_s`` (s). For a zero-order-hold command the lag has
-    a closed form, u_s(t) = u_k + (u_s(t_k) - u_k) exp(-(t - t_k) / tau) in hold period k,
-    with u_s(t_k) from a scan over the periods (:meth:`prepare`): no state, no stiffness, and
-    exactly the nominal model at tau = 0."""
+    """Spool dynamics: the tables are read at a command u_s that follows the held command u
+    through the second-order lag of a mass-spring-damper spool, b u_s'' + a u_s' + u_s = u
+    (a = 2 zeta / omega_n: ``tau_s`` in s, the lag's equivalent delay; b = 1 / omega_n^2:
+    ``tau2_s2`` in s^2), the usual model of a proportional valve's spool (a mass-spring-damper,
+    e.g. Richer and Hurmuzlu 2000, part I). b = 0 is a first-order lag of tau_s, and a = b = 0 the nominal model.
+
+    For a zero-order-hold command the lag has a closed form in each hold period k: the error
+    e = u_s - u_k and its rate evolve by the 2x2 matrix exponential
+    (:func:`_second_order_response`), with the state at the start of every period from a scan
+    over the periods (:meth:`prepare`): no state, no stiffness. The coefficients are read as
+    a + 1e-20 s and b + 1e-60 s^2, overdamped and far faster than the solver's 1e-16 s step
+    past each jump at the null, and smooth in b through 0 (the derivative there is the
+    first-order term the score reads)."""
 
     tau_s: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    tau2_s2: Array = eqx.field(converter=jnp.asarray, default=0.0)
     name: ClassVar[str] = "valve_spool_dynamics"
-    parameters: ClassVar[dict] = {"tau_s": ("nonneg", 1e-2)}
-    null: ClassVar[dict] = {"tau_s": 0.0}
-    probe: ClassVar[dict] = {"tau_s": 0.005}
+    parameters: ClassVar[dict] = {"tau_s": ("nonneg", 1e-2), "tau2_s2": ("nonneg", 1e-5)}
+    null: ClassVar[dict] = {"tau_s": 0.0, "tau2_s2": 0.0}
+    # zeta 0.71 at omega_n = 1 / 3.5 ms (45 Hz)
+    probe: ClassVar[dict] = {"tau_s": 0.005, "tau2_s2": 1.225e-5}
     configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
     regimes: ClassVar[tuple] = ("command step",)
 
     time_field: ClassVar[str] = "tau_s"
 
-    def _tau(self):
-        # Far below the 1e-16 s by which the solver steps past each jump time.
-        return jnp.maximum(self.tau_s, 1e-20)
+    def resolved(self) -> bool:
+        """Resolved if the equivalent delay or the period scale 1/omega_n = sqrt(b) reaches
+        ``_TAU_FLOOR`` (an undamped spool has a = 0)."""
+        return bool(max(float(self.tau_s), float(jnp.sqrt(jnp.maximum(self.tau2_s2, 0.0)))) >= _TAU_FLOOR)
+
+    def _coefficients(self):
+        return self.tau_s + 1e-20, self.tau2_s2 + 1e-60
 
     def prepare(self, inputs):
-        """u_s at the start of every hold period."""
+        """(e, e') at the start of every hold period, e = u_s - u_k."""
         import jax
 
+        a, b = self._coefficients()
         th, uh = inputs.t_hold, inputs.u_hold
-        decay = jnp.exp(-jnp.diff(th) / self._tau())
+        phi = _second_order_response(a, b, jnp.diff(th))
 
         def step(s, k):
-            nxt = uh[k] + (s - uh[k]) * decay[k]
+            e = phi[0][k] * s[0] + phi[1][k] * s[1]
+            v = phi[2][k] * s[0] + phi[3][k] * s[1]
+            nxt = jnp.stack([e + uh[k] - uh[k + 1], v])
             return nxt, nxt
 
-        _, rest = jax.lax.scan(step, uh[0], jnp.arange(th.shape[0] - 1))
-        return jnp.concatenate([uh[:1], rest])
+        _, rest = jax.lax.scan(step, jnp.zeros(2, dtype=uh.dtype), jnp.arange(th.shape[0] - 1))
+        return jnp.concatenate([jnp.zeros((1, 2), dtype=uh.dtype), rest])
 
     def command(self, u, z, ctx):
         inputs, s = ctx["inputs"], ctx["aux"][self.name]
+        a, b = self._coefficients()
         k = inputs.hold_index(ctx["t"])
         dt = jnp.maximum(ctx["t"] - inputs.delay - inputs.t_hold[k], 0.0)
-        return u + (s[k] - inputs.u_hold[k]) * jnp.exp(-dt / self._tau())
+        phi = _second_order_response(a, b, dt)
+        return u + phi[0] * s[k, 0] + phi[1] * s[k, 1]
 
 
 class ValveNullOffset(AbstractEffect):

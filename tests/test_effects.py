@@ -159,26 +159,27 @@ def test_effect_parameters_are_trainable_leaves(circuit):
     assert "effects.sensor_delay.delay_s[0]" in rel_vessel
 
 
-@pytest.mark.parametrize("name,conf,signal", [
-    ("valve_spool_dynamics", "vessel", "p_vessel"),
-    pytest.param("tube_dynamics", "vessel", "p_vessel", marks=pytest.mark.slow),
-    ("pressure_dependent_friction", "cylinder_free", "x"),
-    pytest.param("frictional_lag", "cylinder_free", "x", marks=pytest.mark.slow),
-    pytest.param("heat_transfer", "cylinder_fixed", "p_A", marks=pytest.mark.slow),
+@pytest.mark.parametrize("name,conf,signal,field", [
+    ("valve_spool_dynamics", "vessel", "p_vessel", "tau_s"),
+    ("valve_spool_dynamics", "vessel", "p_vessel", "tau2_s2"),
+    pytest.param("tube_dynamics", "vessel", "p_vessel", None, marks=pytest.mark.slow),
+    ("pressure_dependent_friction", "cylinder_free", "x", None),
+    pytest.param("frictional_lag", "cylinder_free", "x", None, marks=pytest.mark.slow),
+    pytest.param("heat_transfer", "cylinder_fixed", "p_A", None, marks=pytest.mark.slow),
 ])
-def test_gradient_of_a_candidate_parameter_matches_finite_differences(circuit, name, conf, signal):
+def test_gradient_of_a_candidate_parameter_matches_finite_differences(circuit, name, conf, signal, field):
     from kneeid import SolverSettings
 
     settings = SolverSettings(rtol=1e-10, atol=1e-10, max_steps=200_000)
     inp = _inputs(conf)
     cls = LIBRARY[name]
-    field = next(iter(cls.parameters))
+    field = field or next(iter(cls.parameters))
     probe = np.asarray(cls.probe[field], float)
     p0 = float(np.atleast_1d(probe)[0])
 
     def loss(val):  # the field's first entry (a vector field keeps its other probe entries)
         full = jnp.asarray(probe).at[0].set(val) if probe.ndim else val
-        e = make_effect(name, {field: full})
+        e = make_effect(name, {**cls.probe, field: full})
         y = _with(circuit, e).simulate(conf, inp, settings).signals[signal]
         return jnp.mean((y / (1e5 if signal.startswith("p") else 1e-2)) ** 2)
 
@@ -245,6 +246,8 @@ def test_time_constants_below_the_floor_are_not_resolved():
     assert not make_effect("frictional_lag", {"tau_s": 1e-4}).resolved()
     assert make_effect("frictional_lag", {"tau_s": 0.02}).resolved()
     assert not make_effect("valve_spool_dynamics", {"tau_s": 0.0}).resolved()
+    assert not make_effect("valve_spool_dynamics", {"tau_s": 1e-4, "tau2_s2": 1e-8}).resolved()
+    assert make_effect("valve_spool_dynamics", {"tau_s": 0.0, "tau2_s2": 1e-6}).resolved()  # undamped 160 Hz
     assert make_effect("valve_null_offset", {"offset_V": 1e-4}).resolved()  # no floor on a command offset
 
 
@@ -294,3 +297,64 @@ def test_a_dahl_element_on_a_rod_at_rest_starts_carrying_the_pressure_load(circu
     zf = circuit.friction.initial_state()
     assert float(c0.friction_force(jnp.asarray(0.0), zf, 0.01, 4e5, p_b, (y0[-1:],))) == pytest.approx(
         float(circuit.friction_force(jnp.asarray(0.0), zf, 0.01, 4e5, p_b)), abs=1e-12)
+
+
+@pytest.mark.parametrize("tau,tau2", [
+    (2.03e-3, 2.09e-6),        # 110 Hz, zeta 0.7
+    (5e-3, 6.25e-6),           # critically damped
+    (5e-3, 6.25e-6 * (1 + 1e-7)),  # just under, the near-critical series
+    (5e-3, 1e-7),              # strongly overdamped
+    (5e-3, 0.0),               # first-order lag
+    (0.0, 1e-6),               # undamped
+])
+def test_the_spool_command_is_the_second_order_lag_of_the_held_command(tau, tau2):
+    """The closed form per hold period (scan of the 2x2 transition matrix) against the lag
+    b u_s'' + a u_s' + u_s = u integrated by LSODA through the same staircase command."""
+    from scipy.integrate import solve_ivp
+
+    th = np.arange(0.0, 0.2, 1.0 / CONTROL)
+    uh = 5.0 + np.where(np.arange(th.size) % 7 < 3, 1.5, -0.7) + 0.1 * np.arange(th.size) / th.size
+    t = np.linspace(0.0, 0.199, 397)
+    inp = make_inputs(t, uh, th, np.full(t.shape, 7e5), initial=[4e5, 4.6e5, 0.0])
+    e = make_effect("valve_spool_dynamics", {"tau_s": tau, "tau2_s2": tau2})
+    ctx = {"inputs": inp, "aux": {e.name: e.prepare(inp)}}
+    got = np.array([float(e.command(inp.command(s), None, {**ctx, "t": jnp.asarray(s)})) for s in t])
+
+    ref = np.empty_like(t)
+    y = np.array([uh[0], 0.0])
+    for k in range(th.size):  # period by period: the ODE's right-hand side jumps at each hold
+        sel = (t >= th[k]) & (t < (th[k + 1] if k + 1 < th.size else np.inf))
+        end = th[k] + 1.0 / CONTROL
+        if tau2 > 0:
+            rhs = lambda s, z, u=uh[k]: [z[1], (u - z[0] - tau * z[1]) / tau2]
+        else:
+            rhs = lambda s, z, u=uh[k]: [(u - z[0]) / tau, 0.0]
+        sol = solve_ivp(rhs, (th[k], end), y, t_eval=np.concatenate([t[sel], [end]]), rtol=1e-11, atol=1e-12,
+                        method="LSODA")
+        ref[sel] = sol.y[0, :-1]
+        y = sol.y[:, -1]
+    assert np.max(np.abs(got - ref)) <= 1e-7, np.max(np.abs(got - ref))
+    assert np.max(np.abs(got - uh[np.searchsorted(th, t, side="right") - 1])) > 0.05  # the lag shows
+
+
+def test_the_spool_lag_is_smooth_in_its_second_coefficient_through_zero():
+    """tau2 -> 0 is the first-order lag (a pole at -inf): the closed form's derivative in tau2
+    is finite there and matches a one-sided finite difference, and it is continuous through the
+    near-critical branch boundary."""
+    from kneeid.effects import _second_order_response
+
+    def e_at(tau, tau2, s):
+        phi = _second_order_response(tau + 1e-20, tau2 + 1e-60, s)
+        return phi[0] * 1.0 + phi[1] * 30.0
+
+    for s in (1e-3, 5e-3, 1e-2):
+        g = float(jax.grad(e_at, argnums=1)(5e-3, 0.0, s))
+        h = 1e-10
+        fd = float((e_at(5e-3, h, s) - e_at(5e-3, 0.0, s)) / h)
+        assert np.isfinite(g) and g == pytest.approx(fd, rel=1e-3), (s, g, fd)
+    # Across the series' boundary |q| = 1e-4 at t = 5 ms: the response is continuous there.
+    tau, s = 5e-3, 5e-3
+    crit = tau**2 / 4.0
+    tau2 = np.array([crit * (1 + d) for d in np.linspace(-2e-5, 2e-5, 81)])
+    vals = np.array([float(e_at(tau, b, s)) for b in tau2])
+    assert np.max(np.abs(np.diff(vals, 2))) < 1e-9

@@ -185,6 +185,8 @@ def main():
             row |= _floor_columns(row, rec)
         rv = recovered_vs_truth(effects, acc[0] if acc else top)
         row["magnitude_truth_recovered"] = rv
+        if (acc[0] if acc else top).get("derived"):
+            row["derived"] = (acc[0] if acc else top)["derived"]
         # This run's rows merged into the file as it is now: another run into the same folder
         # may have added or rewritten rows since this one started (two runs each wrote back
         # only their own start).

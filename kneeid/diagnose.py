@@ -1466,6 +1466,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             c_n = f["circuit"]
             eff = next(e for e in c_n.effects if e.name == n)
             entry["parameters"] = {k: v for k, v in eff.values().items()}
+            if eff.derived():
+                entry["derived"] = eff.derived()
             entry["test"] = {"train_lr": f["lr_train"], "heldout_lr": f["lr_held"], "critical": f["critical"],
                              "alpha": alpha, "df": f["k"], "overdispersion_train": phi, "overdispersion_heldout": phi_h,
                              "correlation_train": f["correlation_train"], "correlation_heldout": f["correlation_heldout"],
@@ -1701,6 +1703,8 @@ def report_markdown(rep: dict) -> str:
     lines += ["", "## Candidates", "", "| rank | effect | score | accepted | parameters |", "|---|---|---|---|---|"]
     for f in rep["findings"]:
         pars = ", ".join(_fmt_parameter(k, v, f.get("uncertainty", {})) for k, v in f.get("parameters", {}).items())
+        if f.get("derived"):
+            pars += " (" + ", ".join(f"{k}={v:.4g}" for k, v in f["derived"].items()) + ")"
         lines.append(f"| {f['rank']} | {f['effect']} | {f.get('score', float('nan')):.1f} | {f['accepted']} | {pars} |")
     lines += ["", "## Evidence", ""]
     for f in rep["findings"]:

@@ -141,6 +141,11 @@ class AbstractEffect(eqx.Module):
         """Current parameter values (SI), by field name."""
         return {k: jnp.asarray(getattr(self, k)).tolist() for k in self.parameters}
 
+    def derived(self) -> dict:
+        """Physical quantities derived from the parameters, for reports (SI, by name); none by
+        default."""
+        return {}
+
 
 def _speed(v):
     return jnp.sqrt(v * v + _TINY**2)
@@ -392,6 +397,14 @@ class ValveSpoolDynamics(AbstractEffect):
 
     def _coefficients(self):
         return self.tau_s + 1e-20, self.tau2_s2 + 1e-60
+
+    def derived(self) -> dict:
+        """Natural frequency ``f_n_hz`` = 1 / (2 pi sqrt(b)) and damping ratio ``zeta`` =
+        a / (2 sqrt(b)) (absent for a first-order lag, b = 0)."""
+        b = float(self.tau2_s2)
+        if b <= 0.0:
+            return {}
+        return {"f_n_hz": 1.0 / (2.0 * float(jnp.pi) * b**0.5), "zeta": float(self.tau_s) / (2.0 * b**0.5)}
 
     def prepare(self, inputs):
         """(e, e') at the start of every hold period, e = u_s - u_k."""

@@ -358,3 +358,10 @@ def test_the_spool_lag_is_smooth_in_its_second_coefficient_through_zero():
     tau2 = np.array([crit * (1 + d) for d in np.linspace(-2e-5, 2e-5, 81)])
     vals = np.array([float(e_at(tau, b, s)) for b in tau2])
     assert np.max(np.abs(np.diff(vals, 2))) < 1e-9
+
+
+def test_the_spool_reports_its_natural_frequency_and_damping():
+    e = make_effect("valve_spool_dynamics", {"tau_s": 2 * 0.7 / (2 * np.pi * 110.0), "tau2_s2": (2 * np.pi * 110.0) ** -2})
+    d = e.derived()
+    assert d["f_n_hz"] == pytest.approx(110.0, rel=1e-12) and d["zeta"] == pytest.approx(0.7, rel=1e-12)
+    assert make_effect("valve_spool_dynamics", {"tau_s": 0.004}).derived() == {}  # first order: no frequency

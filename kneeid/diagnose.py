@@ -1466,8 +1466,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             c_n = f["circuit"]
             eff = next(e for e in c_n.effects if e.name == n)
             entry["parameters"] = {k: v for k, v in eff.values().items()}
-            if eff.derived():
-                entry["derived"] = eff.derived()
+            if derived := eff.derived():
+                entry["derived"] = derived
             entry["test"] = {"train_lr": f["lr_train"], "heldout_lr": f["lr_held"], "critical": f["critical"],
                              "alpha": alpha, "df": f["k"], "overdispersion_train": phi, "overdispersion_heldout": phi_h,
                              "correlation_train": f["correlation_train"], "correlation_heldout": f["correlation_heldout"],

@@ -367,8 +367,8 @@ class ValveSpoolDynamics(AbstractEffect):
     """Spool dynamics: the tables are read at a command u_s that follows the held command u
     through the second-order lag of a mass-spring-damper spool, b u_s'' + a u_s' + u_s = u
     (a = 2 zeta / omega_n: ``tau_s`` in s, the lag's equivalent delay; b = 1 / omega_n^2:
-    ``tau2_s2`` in s^2), the usual model of a proportional valve's spool (a mass-spring-damper,
-    e.g. Richer and Hurmuzlu 2000, part I). b = 0 is a first-order lag of tau_s, and a = b = 0 the nominal model.
+    ``tau2_s2`` in s^2), the usual model of a proportional valve's spool (e.g. Richer and
+    Hurmuzlu 2000, part I). b = 0 is a first-order lag of tau_s, a = b = 0 the nominal model.
 
     For a zero-order-hold command the lag has a closed form in each hold period k: the error
     e = u_s - u_k and its rate evolve by the 2x2 matrix exponential

@@ -1684,11 +1684,14 @@ def _evidence(name, entry, r, mismatch, f) -> str:
 def _fmt_parameter(name: str, value, uncertainty: dict) -> str:
     """``name=value``, with +- the marginal standard error where the report has one."""
     se = uncertainty.get(name + "_se_marginal")
-    val = np.round(value, 6) if not isinstance(value, list) else np.round(value, 4).tolist()
+
+    def sig(x):  # four significant figures: a 2e-6 s^2 spool coefficient keeps its digits
+        x = np.asarray(x, float)
+        return float(f"{x:.4g}") if x.ndim == 0 else [float(f"{v:.4g}") for v in x.ravel()]
+
     if se is None:
-        return f"{name}={val}"
-    se = np.round(np.asarray(se, float), 6 if np.ndim(se) == 0 else 4)
-    return f"{name}={val} +- {se if np.ndim(se) == 0 else se.tolist()}"
+        return f"{name}={sig(value)}"
+    return f"{name}={sig(value)} +- {sig(se)}"
 
 
 def report_markdown(rep: dict) -> str:

@@ -741,7 +741,7 @@ def test_effect_standard_errors_conditional_and_marginal(monkeypatch):
     assert out["offset_V_se_marginal"] > 1.5 * out["offset_V_se"]
     line = D._fmt_parameter("offset_V", 0.0123, out)
     assert line.startswith("offset_V=0.0123 +- ") and float(line.split("+- ")[1]) == pytest.approx(
-        out["offset_V_se_marginal"], abs=1e-6)
+        out["offset_V_se_marginal"], rel=5e-4)  # four significant figures
 
 
 def test_the_markdown_report_shows_a_finding_s_derived_quantities():
@@ -750,9 +750,10 @@ def test_the_markdown_report_shows_a_finding_s_derived_quantities():
     rep = {"recording": "r.h5", "conclusion": "valve_spool_dynamics", "seconds": 1.0,
            "baseline": {"summary": {"p_vessel": {"mae": 100.0}}}, "mismatch": [],
            "findings": [{"effect": "valve_spool_dynamics", "rank": 1, "score": 5.0, "accepted": True,
-                         "parameters": {"tau_s": 0.002, "tau2_s2": 2e-6},
-                         "uncertainty": {"tau_s_se_marginal": 3e-5},
+                         "parameters": {"tau_s": 0.002, "tau2_s2": 2.0877e-6},
+                         "uncertainty": {"tau_s_se_marginal": 3e-5, "tau2_s2_se_marginal": 8.355e-8},
                          "derived": {"f_n_hz": 112.54, "zeta": 0.7071}}]}
     md = report_markdown(rep)
     assert "tau_s=0.002 +- 3e-05" in md
+    assert "tau2_s2=2.088e-06 +- 8.355e-08" in md  # significant figures, not 6 decimals
     assert "(f_n_hz=112.5, zeta=0.7071)" in md

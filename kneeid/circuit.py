@@ -318,8 +318,8 @@ class Circuit(eqx.Module):
         if any(type(e).inlet_pressure is not AbstractEffect.inlet_pressure for e in effects):
             ctx["m_demand"] = sum(flows[ld][0] for ld in loads)
             p_in = p_s
-            for e in effects:
-                p_in = e.inlet_pressure(p_in, ctx)
+            for e, z in pairs:
+                p_in = e.inlet_pressure(p_in, z, ctx)
             flows = {ld: self.valve.channel_flows(channels[ld], u, p_in, ctx[f"p_{ld}"], params=vp) for ld in loads}
         else:
             p_in = p_s

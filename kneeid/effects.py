@@ -102,7 +102,7 @@ class AbstractEffect(eqx.Module):
         """The supply pressure (Pa) given the measured supply signal ``p_s``."""
         return p_s
 
-    def inlet_pressure(self, p_in, ctx):
+    def inlet_pressure(self, p_in, z, ctx):
         return p_in
 
     def port_pressure(self, load, p, m_net, ctx):
@@ -543,21 +543,54 @@ class TubeDynamics(AbstractEffect):
 
 
 class SupplyPressureDroop(AbstractEffect):
-    """The valve's inlet pressure sags below the measured supply in proportion to the flow the
-    valve draws: p_in = p_s - R m_in (``R`` in Pa s/kg; m_in the inflow the valve would draw
-    at p_s, so the relation stays explicit)."""
+    """The valve's inlet pressure sags below the measured supply under the flow the valve
+    draws, through a linear resistance-capacitance supply line (a restriction ``R`` in Pa s/kg,
+    a pressure regulator's droop or a fitting, ahead of a small volume V_s at the valve's
+    inlet; the same lumped RC form as :class:`TubeDynamics`).
+
+    Quasi-statically the sag is R m, m the inflow the valve draws at the measured supply (so
+    the relation stays explicit); the volume V_s buffers it, so the sag follows R m through a
+    first-order lag of the line's time constant tau = R V_s / (R_air T) (``tau_s`` in s): a
+    valve opening in a step is fed from V_s at first. The lag is written as the tube's: a
+    state q follows R m at T = sqrt(tau^2 + floor^2) (floor ``_TUBE_FLOOR``) and
+    p_in = p_s - (R m + (q - R m) tau / T), which is the instantaneous sag R m exactly at
+    tau = 0 and a lag of tau for tau >> floor. Against a nominal fit whose valve tables have
+    absorbed a steady sag, what remains of a droop is often its lag (the buffered first
+    milliseconds after each opening), which the instantaneous form alone scores with the
+    wrong sign."""
 
     R_Pa_s_kg: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    tau_s: Array = eqx.field(converter=jnp.asarray, default=0.0)
     name: ClassVar[str] = "supply_pressure_droop"
-    parameters: ClassVar[dict] = {"R_Pa_s_kg": ("nonneg", 1e6)}
-    null: ClassVar[dict] = {"R_Pa_s_kg": 0.0}
-    probe: ClassVar[dict] = {"R_Pa_s_kg": 1e6}
+    parameters: ClassVar[dict] = {"R_Pa_s_kg": ("nonneg", 1e6), "tau_s": ("nonneg", 1e-2)}
+    null: ClassVar[dict] = {"R_Pa_s_kg": 0.0, "tau_s": 0.0}
+    probe: ClassVar[dict] = {"R_Pa_s_kg": 3e6, "tau_s": 0.005}
     configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
-    regimes: ClassVar[tuple] = ("large opening", "choked")
+    regimes: ClassVar[tuple] = ("large opening", "choked", "command step")
 
-    def inlet_pressure(self, p_in, ctx):
-        m = jnp.maximum(ctx["m_demand"], 0.0)
-        return p_in - self.R_Pa_s_kg * m
+    def n_states(self, configuration):
+        return 1 if configuration in self.configurations else 0
+
+    def state_scale(self, configuration):
+        return jnp.full((self.n_states(configuration),), 1e4)  # Pa
+
+    def _time_constant(self):
+        return jnp.sqrt(self.tau_s**2 + _TUBE_FLOOR**2)
+
+    def _steady_sag(self, ctx):
+        return self.R_Pa_s_kg * jnp.maximum(ctx["m_demand"], 0.0)
+
+    def inlet_pressure(self, p_in, z, ctx):
+        s = self._steady_sag(ctx)
+        return p_in - (s + (z[0] - s) * self.tau_s / self._time_constant())
+
+    def state_rate(self, z, ctx):
+        return (self._steady_sag(ctx) - z) / self._time_constant()
+
+    def derived(self) -> dict:
+        """The inlet volume the lag implies, V_s = tau R_air T / R (m^3)."""
+        r = float(self.R_Pa_s_kg)
+        return {"V_s_m3": float(self.tau_s) * R_AIR * T_REF / r} if r > 0 else {}
 
 
 class WallHeatTransfer(AbstractEffect):

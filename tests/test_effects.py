@@ -33,9 +33,10 @@ def _with(circuit, *effects):
 
 #: Largest deviation at the null allowed per effect (SI of the signal): exact for every
 #: candidate but the two whose lag needs a state (0.2 ms floor) and the heat-transfer and
-#: tube states (which only change the solver's step sequence: measured 3.0 Pa on the
-#: vessel's charge for the tube, whose own solution is within 3.0 Pa of one at 1e-10).
-_NULL_TOL = {"frictional_lag": 200.0, "heat_transfer": 5.0, "presliding": 1.0, "tube_dynamics": 5.0}
+#: tube and supply-droop states (which only change the solver's step sequence: measured 3.0 Pa
+#: on the vessel's charge for the tube, whose own solution is within 3.0 Pa of one at 1e-10).
+_NULL_TOL = {"frictional_lag": 200.0, "heat_transfer": 5.0, "presliding": 1.0, "tube_dynamics": 5.0,
+             "supply_pressure_droop": 5.0}
 
 
 @pytest.mark.parametrize("conf", ["vessel", "cylinder_fixed", "cylinder_free", "cylinder_driven"])
@@ -162,6 +163,8 @@ def test_effect_parameters_are_trainable_leaves(circuit):
 @pytest.mark.parametrize("name,conf,signal,field", [
     ("valve_spool_dynamics", "vessel", "p_vessel", "tau_s"),
     ("valve_spool_dynamics", "vessel", "p_vessel", "tau2_s2"),
+    ("supply_pressure_droop", "vessel", "p_vessel", "R_Pa_s_kg"),
+    ("supply_pressure_droop", "vessel", "p_vessel", "tau_s"),
     pytest.param("tube_dynamics", "vessel", "p_vessel", None, marks=pytest.mark.slow),
     ("pressure_dependent_friction", "cylinder_free", "x", None),
     pytest.param("frictional_lag", "cylinder_free", "x", None, marks=pytest.mark.slow),
@@ -221,6 +224,34 @@ def test_a_tube_lag_delays_a_vessel_charge_by_its_time_constant(circuit):
         y1 = np.asarray(_with(circuit, make_effect("tube_dynamics", {"tau_s": tau})).simulate("vessel", inp).signals["p_vessel"])
         err = [np.mean((np.interp(t - s, t, y0)[10:90] - y1[10:90]) ** 2) for s in shifts]
         assert 0.7 * tau <= shifts[int(np.argmin(err))] <= 1.2 * tau, tau
+
+
+def test_a_supply_droop_sags_a_choked_charge_and_its_lag_buffers_the_opening(circuit):
+    """A vessel charging choked from atmosphere at a fixed opening (6 V): the instantaneous
+    sag R m cuts its flow (proportional to the inlet pressure) by R m / p_s; the lag tau gives
+    back the mass the inlet volume delivers after the opening, k R m tau with k = m / p_s
+    (the sag is s (1 - (tau / T) e^{-t / T}), so the mass is k s tau whatever the floor)."""
+    t = np.arange(0.0, 0.1, 0.005)
+    th = np.arange(0.0, 0.1, 0.01)
+    inp = make_inputs(t, np.full(th.shape, 6.0), th, np.full(t.shape, 7e5), channel=0, volume=4e-4,
+                      initial=[P_ATM, P_ATM, 0.0])
+    R, tau = 1e7, 0.01
+
+    def charge(**values):
+        return np.asarray(_with(circuit, make_effect("supply_pressure_droop", values)).simulate("vessel", inp)
+                          .signals["p_vessel"])
+
+    p0, p_inst, p_lag = charge(), charge(R_Pa_s_kg=R), charge(R_Pa_s_kg=R, tau_s=tau)
+    gain = 1.4 * 287.0 * 293.15 / 4e-4         # dP/dm of the vessel's inflow (Eq 4.4, n = kappa)
+    m = (p0[1] - p0[0]) / 0.005 / gain          # the nominal choked flow, kg/s
+    assert 4e-3 < m < 6e-3
+    sag = R * m
+    k = slice(6, 20)                            # 30-95 ms, choked throughout
+    assert np.allclose(p_inst[k] - p0[k], -(p0[k] - P_ATM) * sag / 7e5, rtol=0.03)
+    late = slice(10, 20)                        # past 5 T of the lag's transient
+    assert np.allclose(p_lag[late] - p_inst[late], gain * (m / 7e5) * sag * tau, rtol=0.03)
+    assert _with(circuit, make_effect("supply_pressure_droop", {"R_Pa_s_kg": R, "tau_s": tau})
+                 ).effects[0].derived()["V_s_m3"] == pytest.approx(tau * 287.0 * 293.15 / R, rel=1e-3)
 
 
 def test_sensor_delay_has_finite_gradients_on_padded_times():

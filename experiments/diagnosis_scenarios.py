@@ -88,6 +88,9 @@ HELDBACK = [
     ("hb_sensor_delay_small", {"sensor_delay": {"signal": "p_B", "delay_s": 0.001}}, 910),
     ("hb_frictional_lag_small", {"frictional_lag": {"tau_s": 0.007}}, 911),
     ("hb_spool_small", {"valve_spool_dynamics": {"f_n_hz": 110.0, "zeta": 0.7}}, 912),
+    # Added in session 31 with the RC droop candidate, before any run: the droop's sag goes as
+    # 1 / A_s^2 (0.69x the dev 1e-5 m^2's), and a larger inlet volume than the dev's.
+    ("hb_supply_pressure_droop", {"supply_pressure_droop": {"A_s_m2": 1.2e-5, "V_s_m3": 8e-5}}, 913),
 ]
 
 

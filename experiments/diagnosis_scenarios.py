@@ -135,8 +135,8 @@ def recovered_vs_truth(effects: dict, finding: dict):
         return float(np.sum(truth["k_N_m"])), p["phi"] * p["k_N_m"]
     if name == "heat_transfer":
         return 1.0 / truth["tau_th_s"], p["h_1_s"]
-    if name == "supply_pressure_droop" and "V_s_m3" in finding.get("derived", {}):
-        return truth["V_s_m3"], finding["derived"]["V_s_m3"]  # the RC line's V = tau R T / R
+    if name == "supply_pressure_droop" and "A_s_m2" in finding.get("derived", {}):
+        return truth["A_s_m2"], finding["derived"]["A_s_m2"]  # the turbulent part's orifice
     return None
 
 

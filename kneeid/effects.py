@@ -544,27 +544,31 @@ class TubeDynamics(AbstractEffect):
 
 class SupplyPressureDroop(AbstractEffect):
     """The valve's inlet pressure sags below the measured supply under the flow the valve
-    draws, through a linear resistance-capacitance supply line (a restriction ``R`` in Pa s/kg,
-    a pressure regulator's droop or a fitting, ahead of a small volume V_s at the valve's
-    inlet; the same lumped RC form as :class:`TubeDynamics`).
+    draws, through a supply line lumped as a restriction ahead of a small volume V_s at the
+    valve's inlet (a resistance-capacitance line, the form of :class:`TubeDynamics`).
 
-    Quasi-statically the sag is R m, m the inflow the valve draws at the measured supply (so
-    the relation stays explicit); the volume V_s buffers it, so the sag follows R m through a
-    first-order lag of the line's time constant tau = R V_s / (R_air T) (``tau_s`` in s): a
-    valve opening in a step is fed from V_s at first. The lag is written as the tube's: a
-    state q follows R m at T = sqrt(tau^2 + floor^2) (floor ``_TUBE_FLOOR``) and
-    p_in = p_s - (R m + (q - R m) tau / T), which is the instantaneous sag R m exactly at
-    tau = 0 and a lag of tau for tau >> floor. Against a nominal fit whose valve tables have
-    absorbed a steady sag, what remains of a droop is often its lag (the buffered first
-    milliseconds after each opening), which the instantaneous form alone scores with the
-    wrong sign."""
+    Quasi-statically the sag is the restriction's pressure drop at the flow m the valve
+    draws at the measured supply (so the relation stays explicit), in the two-term law of
+    a line's losses, s = R m + K m^2 (Forchheimer): ``R`` (Pa s/kg) the laminar part and a
+    pressure regulator's droop, ``K`` (Pa s^2/kg^2) the turbulent part of an orifice,
+    fitting or hose, K = 1 / (2 rho A^2) for an orifice of area A (any orifice's flow goes as
+    the square root of a small pressure drop). The volume V_s buffers the sag, so it follows
+    s through a first-order lag of the line's time constant (``tau_s`` in s; tau = R_d V_s /
+    (R_air T), R_d = ds/dm the line's differential resistance): a valve opening in a step is
+    fed from V_s at first. The lag is written as the tube's: a state q follows s at
+    T = sqrt(tau^2 + floor^2) (floor ``_TUBE_FLOOR``) and p_in = p_s - (s + (q - s) tau / T),
+    the instantaneous sag exactly at tau = 0 and a lag of tau for tau >> floor. Against a
+    nominal fit whose valve tables have absorbed a steady sag, what remains of a droop is its
+    dependence on the total flow and its lag."""
 
     R_Pa_s_kg: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    K_Pa_s2_kg2: Array = eqx.field(converter=jnp.asarray, default=0.0)
     tau_s: Array = eqx.field(converter=jnp.asarray, default=0.0)
     name: ClassVar[str] = "supply_pressure_droop"
-    parameters: ClassVar[dict] = {"R_Pa_s_kg": ("nonneg", 1e6), "tau_s": ("nonneg", 1e-2)}
-    null: ClassVar[dict] = {"R_Pa_s_kg": 0.0, "tau_s": 0.0}
-    probe: ClassVar[dict] = {"R_Pa_s_kg": 3e6, "tau_s": 0.005}
+    parameters: ClassVar[dict] = {"R_Pa_s_kg": ("nonneg", 1e6), "K_Pa_s2_kg2": ("nonneg", 1e8),
+                                  "tau_s": ("nonneg", 1e-2)}
+    null: ClassVar[dict] = {"R_Pa_s_kg": 0.0, "K_Pa_s2_kg2": 0.0, "tau_s": 0.0}
+    probe: ClassVar[dict] = {"R_Pa_s_kg": 1e6, "K_Pa_s2_kg2": 1e8, "tau_s": 0.005}
     configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
     regimes: ClassVar[tuple] = ("large opening", "choked", "command step")
 
@@ -578,7 +582,8 @@ class SupplyPressureDroop(AbstractEffect):
         return jnp.sqrt(self.tau_s**2 + _TUBE_FLOOR**2)
 
     def _steady_sag(self, ctx):
-        return self.R_Pa_s_kg * jnp.maximum(ctx["m_demand"], 0.0)
+        m = jnp.maximum(ctx["m_demand"], 0.0)
+        return (self.R_Pa_s_kg + self.K_Pa_s2_kg2 * m) * m
 
     def inlet_pressure(self, p_in, z, ctx):
         s = self._steady_sag(ctx)
@@ -588,9 +593,13 @@ class SupplyPressureDroop(AbstractEffect):
         return (self._steady_sag(ctx) - z) / self._time_constant()
 
     def derived(self) -> dict:
-        """The inlet volume the lag implies, V_s = tau R_air T / R (m^3)."""
-        r = float(self.R_Pa_s_kg)
-        return {"V_s_m3": float(self.tau_s) * R_AIR * T_REF / r} if r > 0 else {}
+        """The orifice area of the turbulent part, A = 1 / sqrt(2 rho K) at the supply's
+        density for 6 bar gauge (``A_s_m2``, m^2), and the sag at 10 g/s (``sag_10g_s_Pa``)."""
+        k = float(self.K_Pa_s2_kg2)
+        out = {"sag_10g_s_Pa": float(self.R_Pa_s_kg) * 0.01 + k * 1e-4}
+        if k > 0:
+            out["A_s_m2"] = (2.0 * 7e5 / (R_AIR * T_REF) * k) ** -0.5
+        return out
 
 
 class WallHeatTransfer(AbstractEffect):

@@ -164,6 +164,7 @@ def test_effect_parameters_are_trainable_leaves(circuit):
     ("valve_spool_dynamics", "vessel", "p_vessel", "tau_s"),
     ("valve_spool_dynamics", "vessel", "p_vessel", "tau2_s2"),
     ("supply_pressure_droop", "vessel", "p_vessel", "R_Pa_s_kg"),
+    ("supply_pressure_droop", "vessel", "p_vessel", "K_Pa_s2_kg2"),
     ("supply_pressure_droop", "vessel", "p_vessel", "tau_s"),
     pytest.param("tube_dynamics", "vessel", "p_vessel", None, marks=pytest.mark.slow),
     ("pressure_dependent_friction", "cylinder_free", "x", None),
@@ -226,32 +227,44 @@ def test_a_tube_lag_delays_a_vessel_charge_by_its_time_constant(circuit):
         assert 0.7 * tau <= shifts[int(np.argmin(err))] <= 1.2 * tau, tau
 
 
-def test_a_supply_droop_sags_a_choked_charge_and_its_lag_buffers_the_opening(circuit):
-    """A vessel charging choked from atmosphere at a fixed opening (6 V): the instantaneous
-    sag R m cuts its flow (proportional to the inlet pressure) by R m / p_s; the lag tau gives
-    back the mass the inlet volume delivers after the opening, k R m tau with k = m / p_s
-    (the sag is s (1 - (tau / T) e^{-t / T}), so the mass is k s tau whatever the floor)."""
+@pytest.mark.parametrize("R,K", [(1e7, 0.0), (0.0, 2e9)])
+def test_a_supply_droop_sags_a_choked_charge_and_its_lag_buffers_the_opening(circuit, R, K):
+    """A vessel charging choked from atmosphere at a fixed opening (6 V, ~5 g/s): the
+    instantaneous sag s = R m + K m^2 cuts its flow (proportional to the inlet pressure) by
+    s / p_s; the lag tau gives back the mass the inlet volume delivers after the opening,
+    k s tau with k = m / p_s (the sag is s (1 - (tau / T) e^{-t / T}), so the mass is k s tau
+    whatever the floor)."""
     t = np.arange(0.0, 0.1, 0.005)
     th = np.arange(0.0, 0.1, 0.01)
     inp = make_inputs(t, np.full(th.shape, 6.0), th, np.full(t.shape, 7e5), channel=0, volume=4e-4,
                       initial=[P_ATM, P_ATM, 0.0])
-    R, tau = 1e7, 0.01
+    tau = 0.01
 
     def charge(**values):
         return np.asarray(_with(circuit, make_effect("supply_pressure_droop", values)).simulate("vessel", inp)
                           .signals["p_vessel"])
 
-    p0, p_inst, p_lag = charge(), charge(R_Pa_s_kg=R), charge(R_Pa_s_kg=R, tau_s=tau)
+    p0 = charge()
+    p_inst = charge(R_Pa_s_kg=R, K_Pa_s2_kg2=K)
+    p_lag = charge(R_Pa_s_kg=R, K_Pa_s2_kg2=K, tau_s=tau)
     gain = 1.4 * 287.0 * 293.15 / 4e-4         # dP/dm of the vessel's inflow (Eq 4.4, n = kappa)
     m = (p0[1] - p0[0]) / 0.005 / gain          # the nominal choked flow, kg/s
     assert 4e-3 < m < 6e-3
-    sag = R * m
+    sag = R * m + K * m**2
     k = slice(6, 20)                            # 30-95 ms, choked throughout
     assert np.allclose(p_inst[k] - p0[k], -(p0[k] - P_ATM) * sag / 7e5, rtol=0.03)
     late = slice(10, 20)                        # past 5 T of the lag's transient
     assert np.allclose(p_lag[late] - p_inst[late], gain * (m / 7e5) * sag * tau, rtol=0.03)
-    assert _with(circuit, make_effect("supply_pressure_droop", {"R_Pa_s_kg": R, "tau_s": tau})
-                 ).effects[0].derived()["V_s_m3"] == pytest.approx(tau * 287.0 * 293.15 / R, rel=1e-3)
+
+
+def test_a_supply_droop_reports_the_orifice_area_of_its_turbulent_part():
+    from kneeid.effects import SupplyPressureDroop
+
+    d = SupplyPressureDroop(R_Pa_s_kg=1e6, K_Pa_s2_kg2=6e8).derived()
+    rho = 7e5 / (287.0 * 293.15)
+    assert d["A_s_m2"] == pytest.approx((2 * rho * 6e8) ** -0.5, rel=1e-3)   # 1.0e-5 m^2
+    assert d["sag_10g_s_Pa"] == pytest.approx(1e4 + 6e4, rel=1e-12)
+    assert "A_s_m2" not in SupplyPressureDroop(R_Pa_s_kg=1e6).derived()
 
 
 def test_sensor_delay_has_finite_gradients_on_padded_times():

@@ -314,16 +314,11 @@ class Circuit(eqx.Module):
             u = e.command(u, z, ctx)
         ctx["u"] = u
         vp = self._valve_parameters(aux, inputs, t)  # present only if no effect changed u
-        flows = {ld: self.valve.channel_flows(channels[ld], u, p_s, ctx[f"p_{ld}"], params=vp) for ld in loads}
-        if any(type(e).inlet_pressure is not AbstractEffect.inlet_pressure for e in effects):
-            ctx["m_demand"] = sum(flows[ld][0] for ld in loads)
-            p_in = p_s
-            for e, z in pairs:
-                p_in = e.inlet_pressure(p_in, z, ctx)
-            flows = {ld: self.valve.channel_flows(channels[ld], u, p_in, ctx[f"p_{ld}"], params=vp) for ld in loads}
-        else:
-            p_in = p_s
+        p_in = p_s
+        for e, z in pairs:
+            p_in = e.inlet_pressure(p_in, z, ctx)
         ctx["p_in"] = p_in
+        flows = {ld: self.valve.channel_flows(channels[ld], u, p_in, ctx[f"p_{ld}"], params=vp) for ld in loads}
         if any(type(e).port_pressure is not AbstractEffect.port_pressure for e in effects):
             for ld in loads:
                 p_port = ctx[f"p_{ld}"]

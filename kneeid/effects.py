@@ -547,19 +547,19 @@ class SupplyPressureDroop(AbstractEffect):
     draws, through a supply line lumped as a restriction ahead of a small volume V_s at the
     valve's inlet (a resistance-capacitance line, the form of :class:`TubeDynamics`).
 
-    Quasi-statically the sag is the restriction's pressure drop at the flow m the valve
-    draws at the measured supply (so the relation stays explicit), in the two-term law of
-    a line's losses, s = R m + K m^2 (Forchheimer): ``R`` (Pa s/kg) the laminar part and a
-    pressure regulator's droop, ``K`` (Pa s^2/kg^2) the turbulent part of an orifice,
-    fitting or hose, K = 1 / (2 rho A^2) for an orifice of area A (any orifice's flow goes as
-    the square root of a small pressure drop). The volume V_s buffers the sag, so it follows
-    s through a first-order lag of the line's time constant (``tau_s`` in s; tau = R_d V_s /
-    (R_air T), R_d = ds/dm the line's differential resistance): a valve opening in a step is
-    fed from V_s at first. The lag is written as the tube's: a state q follows s at
-    T = sqrt(tau^2 + floor^2) (floor ``_TUBE_FLOOR``) and p_in = p_s - (s + (q - s) tau / T),
-    the instantaneous sag exactly at tau = 0 and a lag of tau for tau >> floor. Against a
-    nominal fit whose valve tables have absorbed a steady sag, what remains of a droop is its
-    dependence on the total flow and its lag."""
+    The restriction's pressure drop at the valve's inflow m (at the inlet pressure) follows
+    the two-term law of a line's losses, s = R m + K m^2 (Forchheimer): ``R`` (Pa s/kg) the
+    laminar part and a pressure regulator's droop, ``K`` (Pa s^2/kg^2) the turbulent part of
+    an orifice, fitting or hose, K = 1 / (2 rho A^2) for an orifice of area A (any orifice's
+    flow goes as the square root of a small pressure drop). The volume V_s buffers it: the sag
+    q is a state, p_in = p_s - q, that follows s through a first-order lag of the line's time
+    constant (``tau_s`` in s; tau = R_d V_s / (R_air T), R_d = ds/dm the line's differential
+    resistance), at T = sqrt(tau^2 + floor^2) (floor ``_TUBE_FLOOR``, 2 ms: a lag of 2 ms is
+    below what 200 Hz data resolve, and keeps the state off the explicit solver's stiffness).
+    Because s is read at the flow the valve draws at p_in, the sag limits itself: it vanishes
+    as a load fills to supply, and can never exceed the available pressure drop (a sag
+    computed from the flow drawn at the measured supply, an explicit form of session 31,
+    held a vessel charged at full opening 1.4 bar below supply for good)."""
 
     R_Pa_s_kg: Array = eqx.field(converter=jnp.asarray, default=0.0)
     K_Pa_s2_kg2: Array = eqx.field(converter=jnp.asarray, default=0.0)
@@ -581,16 +581,12 @@ class SupplyPressureDroop(AbstractEffect):
     def _time_constant(self):
         return jnp.sqrt(self.tau_s**2 + _TUBE_FLOOR**2)
 
-    def _steady_sag(self, ctx):
-        m = jnp.maximum(ctx["m_demand"], 0.0)
-        return (self.R_Pa_s_kg + self.K_Pa_s2_kg2 * m) * m
-
     def inlet_pressure(self, p_in, z, ctx):
-        s = self._steady_sag(ctx)
-        return p_in - (s + (z[0] - s) * self.tau_s / self._time_constant())
+        return p_in - z[0]
 
     def state_rate(self, z, ctx):
-        return (self._steady_sag(ctx) - z) / self._time_constant()
+        m = jnp.maximum(sum(ctx[f"m_in_{ld}"] for ld in ctx["loads"]), 0.0)
+        return ((self.R_Pa_s_kg + self.K_Pa_s2_kg2 * m) * m - z) / self._time_constant()
 
     def derived(self) -> dict:
         """The orifice area of the turbulent part, A = 1 / sqrt(2 rho K) at the supply's

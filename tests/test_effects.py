@@ -229,14 +229,17 @@ def test_a_tube_lag_delays_a_vessel_charge_by_its_time_constant(circuit):
 
 @pytest.mark.parametrize("R,K", [(1e7, 0.0), (0.0, 2e9)])
 def test_a_supply_droop_sags_a_choked_charge_and_its_lag_buffers_the_opening(circuit, R, K):
-    """A vessel charging choked from atmosphere at a fixed opening (6 V, ~5 g/s): the
-    instantaneous sag s = R m + K m^2 cuts its flow (proportional to the inlet pressure) by
-    s / p_s; the lag tau gives back the mass the inlet volume delivers after the opening,
-    k s tau with k = m / p_s (the sag is s (1 - (tau / T) e^{-t / T}), so the mass is k s tau
-    whatever the floor)."""
+    """A vessel charging choked from atmosphere at a fixed opening (6 V, ~5 g/s, m = k p_in):
+    the sag q settles where q = R m + K m^2 with m = k (p_s - q), and cuts the charge by
+    q / p_s; the lag T gives back the mass the inlet volume delivers after the opening,
+    k q T / (1 + g), g = (R + 2 K m) k the line's loop gain (at tau = 0 the sag follows at
+    the 2 ms floor T_0, which gives back k q T_0 / (1 + g))."""
+    from kneeid.effects import _TUBE_FLOOR
+
     t = np.arange(0.0, 0.1, 0.005)
     th = np.arange(0.0, 0.1, 0.01)
-    inp = make_inputs(t, np.full(th.shape, 6.0), th, np.full(t.shape, 7e5), channel=0, volume=4e-4,
+    p_s = 7e5
+    inp = make_inputs(t, np.full(th.shape, 6.0), th, np.full(t.shape, p_s), channel=0, volume=4e-4,
                       initial=[P_ATM, P_ATM, 0.0])
     tau = 0.01
 
@@ -248,13 +251,33 @@ def test_a_supply_droop_sags_a_choked_charge_and_its_lag_buffers_the_opening(cir
     p_inst = charge(R_Pa_s_kg=R, K_Pa_s2_kg2=K)
     p_lag = charge(R_Pa_s_kg=R, K_Pa_s2_kg2=K, tau_s=tau)
     gain = 1.4 * 287.0 * 293.15 / 4e-4         # dP/dm of the vessel's inflow (Eq 4.4, n = kappa)
-    m = (p0[1] - p0[0]) / 0.005 / gain          # the nominal choked flow, kg/s
-    assert 4e-3 < m < 6e-3
-    sag = R * m + K * m**2
-    k = slice(6, 20)                            # 30-95 ms, choked throughout
-    assert np.allclose(p_inst[k] - p0[k], -(p0[k] - P_ATM) * sag / 7e5, rtol=0.03)
-    late = slice(10, 20)                        # past 5 T of the lag's transient
-    assert np.allclose(p_lag[late] - p_inst[late], gain * (m / 7e5) * sag * tau, rtol=0.03)
+    k = (p0[1] - p0[0]) / 0.005 / gain / p_s    # the nominal choked flow over the inlet pressure
+    assert 4e-3 < k * p_s < 6e-3
+    # w = p_s - q solves K k^2 w^2 + (R k + 1) w - p_s = 0
+    w = p_s / (1 + R * k) if K == 0 else (-(R * k + 1) + np.sqrt((R * k + 1) ** 2 + 4 * K * k**2 * p_s)) / (2 * K * k**2)
+    q, m = p_s - w, k * w
+    g = (R + 2 * K * m) * k
+    buffered = lambda T: gain * k * q * T / (1 + g)  # noqa: E731 - the mass the lag T gives back, as pressure
+    late = slice(6, 20)                         # 30-95 ms: choked throughout, past the lags' transients
+    assert np.allclose(p_inst[late] - p0[late], -(p0[late] - P_ATM) * q / p_s + buffered(_TUBE_FLOOR), rtol=0.03)
+    extra = buffered(np.hypot(tau, _TUBE_FLOOR)) - buffered(_TUBE_FLOOR)
+    assert np.allclose(p_lag[10:20] - p_inst[10:20], extra, rtol=0.03)
+
+
+def test_a_supply_droop_lets_a_vessel_fill_to_supply():
+    """The sag is read at the flow drawn at the inlet pressure, so it vanishes as the vessel
+    fills: a full opening (10 V) charges to the supply whatever the restriction."""
+    from kneeid import thesis_circuit
+
+    t = np.arange(0.0, 1.5, 0.005)
+    th = np.arange(0.0, 1.5, 0.01)
+    inp = make_inputs(t, np.full(th.shape, 10.0), th, np.full(t.shape, 7e5), channel=0, volume=4e-4,
+                      initial=[P_ATM, P_ATM, 0.0])
+    for values in ({"K_Pa_s2_kg2": 6e8, "tau_s": 0.005}, {"R_Pa_s_kg": 1e7, "K_Pa_s2_kg2": 1.3e8}):
+        p = np.asarray(_with(thesis_circuit(), make_effect("supply_pressure_droop", values)).simulate("vessel", inp)
+                       .signals["p_vessel"])
+        assert abs(p[-1] - 7e5) < 500.0, values
+        assert np.all(p > P_ATM - 500.0)
 
 
 def test_a_supply_droop_reports_the_orifice_area_of_its_turbulent_part():

@@ -488,6 +488,12 @@ class PistonLeakage(AbstractEffect):
         return {"A": -m_ab, "B": m_ab - self.G_rod_kg_s_Pa * (ctx["p_B"] - P_ATM)}
 
 
+def _lag_time_constant(tau):
+    """The time constant (s) a lag state follows at: T = sqrt(tau^2 + floor^2), floor
+    ``_TUBE_FLOOR``, so a lag of tau -> 0 keeps the explicit solver's steps above ~2 ms."""
+    return jnp.sqrt(tau**2 + _TUBE_FLOOR**2)
+
+
 class TubeDynamics(AbstractEffect):
     """A tube between valve port and load, lumped as its first mode (the lumped
     resistance-capacitance form of Richer and Hurmuzlu's line model): a resistance and a
@@ -528,18 +534,16 @@ class TubeDynamics(AbstractEffect):
     def port_pressure(self, load, p, m_net, ctx):
         return p + self.R_Pa_s_kg * m_net
 
-    def _time_constant(self):
-        return jnp.sqrt(self.tau_s**2 + _TUBE_FLOOR**2)
 
     def flow_into_load(self, load, parts, z, ctx):
         k = 2 * ctx["loads"].index(load)
-        w = self.tau_s / self._time_constant()
+        w = self.tau_s / _lag_time_constant(self.tau_s)
         m_in, m_ex = parts[0], -parts[1]
         return [m_in + (z[k] - m_in) * w, -(m_ex + (z[k + 1] - m_ex) * w)] + list(parts[2:])
 
     def state_rate(self, z, ctx):
         m = jnp.stack([f for ld in ctx["loads"] for f in (ctx[f"m_in_{ld}"], ctx[f"m_ex_{ld}"])])
-        return (m - z) / self._time_constant()
+        return (m - z) / _lag_time_constant(self.tau_s)
 
 
 class SupplyPressureDroop(AbstractEffect):
@@ -578,15 +582,13 @@ class SupplyPressureDroop(AbstractEffect):
     def state_scale(self, configuration):
         return jnp.full((self.n_states(configuration),), 1e4)  # Pa
 
-    def _time_constant(self):
-        return jnp.sqrt(self.tau_s**2 + _TUBE_FLOOR**2)
 
     def inlet_pressure(self, p_in, z, ctx):
         return p_in - z[0]
 
     def state_rate(self, z, ctx):
         m = jnp.maximum(sum(ctx[f"m_in_{ld}"] for ld in ctx["loads"]), 0.0)
-        return ((self.R_Pa_s_kg + self.K_Pa_s2_kg2 * m) * m - z) / self._time_constant()
+        return ((self.R_Pa_s_kg + self.K_Pa_s2_kg2 * m) * m - z) / _lag_time_constant(self.tau_s)
 
     def derived(self) -> dict:
         """The orifice area of the turbulent part, A = 1 / sqrt(2 rho K) at the supply's

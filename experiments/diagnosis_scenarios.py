@@ -8,8 +8,9 @@ Each scenario: the rig's truth (effect, magnitude, seed), the diagnosis protocol
 (:func:`kneeid.protocols.diagnosis_protocols`, 200 Hz), then the diagnosis. Per scenario the
 table gives the top-ranked and the accepted effects, held-out MAE before/after on the most
 improved signal, the fraction of the gap to the noise floor closed (noise MAE = 0.80 sigma,
-sigma estimated from the data), and the recovered magnitude against the truth where the
-candidate's parameter has a counterpart in the rig's truth model. Results are appended to
+sigma estimated from the data), the held-out test and signal the conclusion made worst (its
+MAE after / before: the gap reads one signal only), and the recovered magnitude against the
+truth where the candidate's parameter has a counterpart in the rig's truth model. Results are appended to
 ``summary.json`` / ``summary.md`` after every scenario (a rerun skips finished ones).
 
 The ``heldback`` set uses other seeds and magnitudes than ``dev`` and was not looked at while
@@ -106,6 +107,24 @@ def gap_to_floor(imp: dict, sigma_true: float, sigma_estimated: float) -> dict:
             "gap_closed": (b - f) / (b - floor) if b > floor else None, "nominal_over_noise": b / floor}
 
 
+def heldout_worst(report: dict):
+    """The held-out (test, signal) whose MAE the conclusion changed most for the worse:
+    ``{"test", "signal", "before", "after", "ratio"}`` with ratio = after / before, the largest
+    over every held-out test and signal (below 1 where all improved); None where the report
+    has no after-model. The gap column reads one signal only, which hides a test made worse."""
+    after = (report.get("after") or {}).get("metrics")
+    if not after:
+        return None
+    before = report["baseline"]["metrics"]
+    rows = [{"test": t, "signal": sig, "before": before[t][sig]["mae"], "after": after[t][sig]["mae"]}
+            for t in report["split"]["heldout"] if t in after and t in before
+            for sig in after[t] if sig in before[t] and before[t][sig]["mae"] > 0]
+    if not rows:
+        return None
+    w = max(rows, key=lambda r: r["after"] / r["before"])
+    return w | {"ratio": w["after"] / w["before"]}
+
+
 def recovered_vs_truth(effects: dict, finding: dict):
     """(truth, recovered) of the top finding's magnitude where the candidate's parameter has a
     counterpart in the rig's truth model, else None."""
@@ -149,8 +168,8 @@ def main():
     ap.add_argument("--candidate-steps", type=int, default=6)
     ap.add_argument("--top", type=int, default=2)
     ap.add_argument("--refloor", action="store_true",
-                    help="recompute the noise floor and gap columns of the rows already in the "
-                         "summary (rows written before the floor was the rig's known noise)")
+                    help="recompute the noise floor, gap and worst held-out columns of the rows already "
+                         "in the summary (rows written before those columns were)")
     a = ap.parse_args()
     scen = DEV if a.set == "dev" else HELDBACK
     if a.only:
@@ -190,6 +209,7 @@ def main():
             row |= _floor_columns(row, rec)
         rv = recovered_vs_truth(effects, acc[0] if acc else top)
         row["magnitude_truth_recovered"] = rv
+        row["heldout_worst"] = heldout_worst(rep)
         if (acc[0] if acc else top).get("derived"):
             row["derived"] = (acc[0] if acc else top)["derived"]
         # This run's rows merged into the file as it is now: another run into the same folder
@@ -212,10 +232,14 @@ def _floor_columns(row: dict, rec) -> dict:
 
 
 def _refloor(summary: dict, out: Path):
-    """Rewrite the floor columns of every row from its stored held-out MAEs, in place."""
+    """Rewrite the floor columns of every row from its stored held-out MAEs, and its worst
+    held-out change from its report, in place."""
     for name, row in summary.items():
         if row.get("improvement"):
             row |= _floor_columns(row, read_recording(out / f"{name}.h5"))
+        report = out / name / "report.json"
+        if report.exists():
+            row["heldout_worst"] = heldout_worst(json.loads(report.read_text()))
 
 
 def _write_summary(summary: dict, path: Path):
@@ -236,8 +260,9 @@ def _load_summary(path: Path) -> dict:
 
 def _table(summary):
     lines = ["| scenario | truth | top-1 (named) | best score | conclusion | held-out MAE before -> after "
-             "| nominal / noise MAE | gap closed | magnitude truth / recovered | seconds |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| nominal / noise MAE | gap closed | worst held-out after / before | magnitude truth / recovered "
+             "| seconds |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in summary.items():
         imp = r.get("improvement") or {}
         mae = (f"{imp['signal']} {imp['heldout_mae_before']:.4g} -> {imp['heldout_mae_after']:.4g}" if imp else "")
@@ -245,8 +270,10 @@ def _table(summary):
         mv = r.get("magnitude_truth_recovered")
         mv = f"{mv[0]:.3g} / {mv[1]:.3g}" if mv else ""
         ratio = f"{r['nominal_over_noise']:.2f}" if r.get("nominal_over_noise") is not None else ""
+        w = r.get("heldout_worst")
+        worst = f"{w['test']} {w['signal']} {w['before']:.4g} -> {w['after']:.4g} ({w['ratio']:.2f})" if w else ""
         lines.append(f"| {name} | {r['truth']} | {r['top1']} | {r.get('top1_by_score', r['top1'])} | {r['conclusion']} "
-                     f"| {mae} | {ratio} | {gap} | {mv} | {r['seconds']:.0f} |")
+                     f"| {mae} | {ratio} | {gap} | {worst} | {mv} | {r['seconds']:.0f} |")
     ok1 = sum(1 for r in summary.values() if r["truth"] != "none" and r["top1"] in r["truth"].split("+"))
     n1 = sum(1 for r in summary.values() if r["truth"] != "none")
     nulls = [r for r in summary.values() if r["truth"] == "none"]

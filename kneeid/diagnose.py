@@ -32,7 +32,9 @@ Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
    candidate's fit (the candidate at its null, its Gauss-Newton projection onto the nuisance
    parameters handed to them, :func:`null_refit`): the nominal model's best known point, so a
    gain carried by the re-estimated nuisance parameters (or by the candidate's extra
-   iterations) is not credited to the effect. Residuals within a window are autocorrelated
+   iterations) is not credited to the effect. On the held-out and left-out tests the null is
+   the best-predicting of the nominal fits the fitted tests cannot tell from that point (train
+   LR below the 1-df critical value). Residuals within a window are autocorrelated
    (a misfit is a smooth curve), so each LR is divided by the long-run variance factor of the
    comparison (:func:`correlation_factor`, at least 1).
    Both must pass, the cross-validated LR also without its most influential fitted test
@@ -591,6 +593,29 @@ def correlation_factor(r_alt: list, r_null: list, huber: float | None = HUBER) -
         return 1.0
     phi = ss / n
     return float(num / (phi * den)) if phi > 0 else 1.0
+
+
+def equivalent_null(nulls: list, phi: float, critical: float) -> dict:
+    """The null model of the acceptance tests from the nominal-model fits at hand (dicts with
+    ``model``, ``loss``, ``loss_held``, ``loss_loo``, ``loo``, ``r``, ``r_held``): on the fitted
+    tests the best of them; on the held-out and the left-out tests the best-predicting of those
+    the fitted tests cannot tell from it (train LR 2 (L - L_best) / phi below ``critical``, the
+    1-df critical value). A null picked on the fitted tests by a hair can predict the held-out
+    tests worse than its equals, and that gap would be credited to every candidate (hb_null,
+    session 32: a null 0.4 lower on the fitted tests and 17 higher held out than the control
+    fit gave two spurious candidates cross-validated LRs of 13.9 and 18.0 against a critical
+    13.8). ``n_equal``: how many fits were equal."""
+    best = min(nulls, key=lambda m: m["loss"])
+    equal = [m for m in nulls if 2.0 * (m["loss"] - best["loss"]) / phi < critical] or [best]
+    held = min(equal, key=lambda m: m["loss_held"])
+    loo = min((m for m in equal if np.isfinite(m["loss_loo"])), key=lambda m: m["loss_loo"], default=best)
+    label = best["model"]
+    if held is not best:
+        label += f"; held out: the {held['model']}"
+    if loo is not best:
+        label += f"; left out one by one: the {loo['model']}"
+    return best | {"model": label, "loss_held": held["loss_held"], "r_held": held["r_held"],
+                   "loss_loo": loo["loss_loo"], "loo": loo["loo"], "n_equal": len(equal)}
 
 
 def null_refit(tr: _Fitter, cp: _Problem, combo, theta, states, steps: int, log=print, keep=()) -> tuple:
@@ -1314,17 +1339,19 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                                       "fits": done})
 
     def judge_all():
-        # One null model for every candidate: of the nominal-model fits at hand (the control
-        # fit and each candidate's null refit), the one that fits the fitted tests best --
-        # chosen on them, not on the held-out tests. Each candidate judged against its own
-        # refit would be judged against a different (and often a worse) nominal model than
-        # its rivals.
+        # One null model for every candidate, from the nominal-model fits at hand (the control
+        # fit and each candidate's null refit; equivalent_null): the best on the fitted tests,
+        # and on held-out tests the best of its equals there. Each candidate judged against
+        # its own refit would be judged against a different (and often a worse) nominal model
+        # than its rivals.
         finite_nulls = [m for m in nulls if np.isfinite(m["loss"]) and np.isfinite(m["loss_held"]) and m["r"] is not None]
-        best = min(finite_nulls or nulls[:1], key=lambda m: m["loss"])
-        log(f"  null model: the {best['model']} (loss {best['loss']:.1f}, held out {best['loss_held']:.1f})")
+        null = equivalent_null(finite_nulls or nulls[:1], phi, _chi2_quantile(1.0 - alpha, 1))
+        log(f"  null model: the {null['model']} (loss {null['loss']:.1f}, held out {null['loss_held']:.1f}, "
+            f"left out one by one {null['loss_loo']:.1f}; {null['n_equal']} of {len(finite_nulls)} nominal fits "
+            f"equal on the fitted tests)")
         for n in chosen:
-            judge(fits[(n,)], best)
-        return best, [n for n in chosen if fits[(n,)]["accepted"]]
+            judge(fits[(n,)], null)
+        return null, [n for n in chosen if fits[(n,)]["accepted"]]
 
     for n in chosen:
         fits[(n,)] = fit_combo((n,))

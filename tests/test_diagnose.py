@@ -757,3 +757,27 @@ def test_the_markdown_report_shows_a_finding_s_derived_quantities():
     assert "tau_s=0.002 +- 3e-05" in md
     assert "tau2_s2=2.088e-06 +- 8.355e-08" in md  # significant figures, not 6 decimals
     assert "(f_n_hz=112.5, zeta=0.7071)" in md
+
+
+def test_the_null_is_the_best_on_the_fitted_tests_and_its_best_predicting_equal_elsewhere():
+    """Of nominal fits A (loss 100.0) and B (99.8), equal on the fitted tests at a 1-df critical
+    value of 10.83, and C (120.0), not equal: the null's training loss and residuals are B's,
+    its held-out loss and residuals A's (60 < 70), its left-out loss A's (110 < 112); C's
+    better held-out (50) and left-out (100) losses are not used."""
+    from kneeid.diagnose import equivalent_null
+
+    fit = lambda name, L, Lh, Ll: {"model": name, "loss": L, "loss_held": Lh, "loss_loo": Ll,
+                                   "loo": {"t": Ll}, "r": [name], "r_held": [name + " held"]}
+    a, b, c = fit("A", 100.0, 60.0, 110.0), fit("B", 99.8, 70.0, 112.0), fit("C", 120.0, 50.0, 100.0)
+    null = equivalent_null([a, b, c], phi=1.0, critical=10.83)
+    assert null["loss"] == 99.8 and null["r"] == ["B"]
+    assert null["loss_held"] == 60.0 and null["r_held"] == ["A held"]
+    assert null["loss_loo"] == 110.0 and null["loo"] == {"t": 110.0}
+    assert null["n_equal"] == 2 and null["model"].startswith("B; held out: the A")
+    # A null alone, or one with no equal: itself on every test.
+    assert equivalent_null([c], phi=1.0, critical=10.83)["loss_held"] == 50.0
+    only_b = equivalent_null([b, c], phi=1.0, critical=10.83)
+    assert (only_b["loss_held"], only_b["model"], only_b["n_equal"]) == (70.0, "B", 1)
+    # A wider phi makes C an equal of B: its held-out and left-out losses are then used.
+    wide = equivalent_null([a, b, c], phi=10.0, critical=10.83)
+    assert (wide["loss"], wide["loss_held"], wide["loss_loo"], wide["n_equal"]) == (99.8, 50.0, 100.0, 3)

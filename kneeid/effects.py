@@ -534,7 +534,6 @@ class TubeDynamics(AbstractEffect):
     def port_pressure(self, load, p, m_net, ctx):
         return p + self.R_Pa_s_kg * m_net
 
-
     def flow_into_load(self, load, parts, z, ctx):
         k = 2 * ctx["loads"].index(load)
         w = self.tau_s / _lag_time_constant(self.tau_s)
@@ -581,7 +580,6 @@ class SupplyPressureDroop(AbstractEffect):
 
     def state_scale(self, configuration):
         return jnp.full((self.n_states(configuration),), 1e4)  # Pa
-
 
     def inlet_pressure(self, p_in, z, ctx):
         return p_in - z[0]

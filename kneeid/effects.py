@@ -554,11 +554,16 @@ class SupplyPressureDroop(AbstractEffect):
     the two-term law of a line's losses, s = R m + K m^2 (Forchheimer): ``R`` (Pa s/kg) the
     laminar part and a pressure regulator's droop, ``K`` (Pa s^2/kg^2) the turbulent part of
     an orifice, fitting or hose, K = 1 / (2 rho A^2) for an orifice of area A (any orifice's
-    flow goes as the square root of a small pressure drop). The volume V_s buffers it: the sag
-    q is a state, p_in = p_s - q, that follows s through a first-order lag of the line's time
-    constant (``tau_s`` in s; tau = R_d V_s / (R_air T), R_d = ds/dm the line's differential
-    resistance), at T = sqrt(tau^2 + floor^2) (floor ``_TUBE_FLOOR``, 2 ms: a lag of 2 ms is
-    below what 200 Hz data resolve, and keeps the state off the explicit solver's stiffness).
+    flow goes as the square root of a small pressure drop). The volume ``V_s_m3`` (m^3)
+    buffers it: the sag q is a state, p_in = p_s - q, from the inlet volume's mass balance
+    C dp_in/dt = m_line - m (Eq 4.4 at the isothermal capacitance C = V_s / (R_air T)), which
+    linearised in the line's flow reads q' = (s(m) - q) / (C R_d), R_d = ds/dm at the line's
+    own flow = sqrt(R^2 + 4 K q) (the slope of s at the flow that drops q). The lag is
+    therefore not a constant: a turbulent line answers a small flow fast and a large one
+    slowly (1.6 ms at 2 g/s and 16 ms at 20 g/s for 1.2e-5 m^2 and 80 cm^3; a constant lag
+    fitted to such a line doubled the vessel tests' misfit and read K at 0.6x). It is taken at
+    T = sqrt((C R_d)^2 + floor^2) (floor ``_TUBE_FLOOR``, 2 ms: a lag of 2 ms is below what
+    200 Hz data resolve, and keeps the state off the explicit solver's stiffness).
     Because s is read at the flow the valve draws at p_in, the sag limits itself: it vanishes
     as a load fills to supply, and can never exceed the available pressure drop (a sag
     computed from the flow drawn at the measured supply, an explicit form of session 31,
@@ -566,12 +571,12 @@ class SupplyPressureDroop(AbstractEffect):
 
     R_Pa_s_kg: Array = eqx.field(converter=jnp.asarray, default=0.0)
     K_Pa_s2_kg2: Array = eqx.field(converter=jnp.asarray, default=0.0)
-    tau_s: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    V_s_m3: Array = eqx.field(converter=jnp.asarray, default=0.0)
     name: ClassVar[str] = "supply_pressure_droop"
     parameters: ClassVar[dict] = {"R_Pa_s_kg": ("nonneg", 1e6), "K_Pa_s2_kg2": ("nonneg", 1e8),
-                                  "tau_s": ("nonneg", 1e-2)}
-    null: ClassVar[dict] = {"R_Pa_s_kg": 0.0, "K_Pa_s2_kg2": 0.0, "tau_s": 0.0}
-    probe: ClassVar[dict] = {"R_Pa_s_kg": 1e6, "K_Pa_s2_kg2": 1e8, "tau_s": 0.005}
+                                  "V_s_m3": ("nonneg", 1e-4)}
+    null: ClassVar[dict] = {"R_Pa_s_kg": 0.0, "K_Pa_s2_kg2": 0.0, "V_s_m3": 0.0}
+    probe: ClassVar[dict] = {"R_Pa_s_kg": 1e6, "K_Pa_s2_kg2": 1e8, "V_s_m3": 5e-5}
     configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free")
     regimes: ClassVar[tuple] = ("large opening", "choked", "command step")
 
@@ -584,15 +589,24 @@ class SupplyPressureDroop(AbstractEffect):
     def inlet_pressure(self, p_in, z, ctx):
         return p_in - z[0]
 
+    def lag_time_constant(self, q):
+        """The line's lag T (s) at a sag ``q`` (Pa): sqrt((C R_d(q))^2 + floor^2)."""
+        # The 1e6 (R_d >= 1e3 Pa s/kg, far below any line's) keeps the root's slope finite at
+        # the null R = K = q = 0.
+        r_d = jnp.sqrt(self.R_Pa_s_kg**2 + 4.0 * self.K_Pa_s2_kg2 * jnp.maximum(q, 0.0) + 1e6)
+        return _lag_time_constant(self.V_s_m3 / (R_AIR * T_REF) * r_d)
+
     def state_rate(self, z, ctx):
         m = jnp.maximum(sum(ctx[f"m_in_{ld}"] for ld in ctx["loads"]), 0.0)
-        return ((self.R_Pa_s_kg + self.K_Pa_s2_kg2 * m) * m - z) / _lag_time_constant(self.tau_s)
+        return ((self.R_Pa_s_kg + self.K_Pa_s2_kg2 * m) * m - z) / self.lag_time_constant(z[0])
 
     def derived(self) -> dict:
         """The orifice area of the turbulent part, A = 1 / sqrt(2 rho K) at the supply's
-        density for 6 bar gauge (``A_s_m2``, m^2), and the sag at 10 g/s (``sag_10g_s_Pa``)."""
-        k = float(self.K_Pa_s2_kg2)
-        out = {"sag_10g_s_Pa": float(self.R_Pa_s_kg) * 0.01 + k * 1e-4}
+        density for 6 bar gauge (``A_s_m2``, m^2), the sag at 10 g/s (``sag_10g_s_Pa``) and
+        the line's lag there (``tau_10g_s_s``, s: C R_d with R_d = R + 2 K m)."""
+        k, r = float(self.K_Pa_s2_kg2), float(self.R_Pa_s_kg)
+        out = {"sag_10g_s_Pa": r * 0.01 + k * 1e-4,
+               "tau_10g_s_s": float(self.V_s_m3) / (R_AIR * T_REF) * (r + 2.0 * k * 0.01)}
         if k > 0:
             out["A_s_m2"] = (2.0 * 7e5 / (R_AIR * T_REF) * k) ** -0.5
         return out

@@ -165,7 +165,7 @@ def test_effect_parameters_are_trainable_leaves(circuit):
     ("valve_spool_dynamics", "vessel", "p_vessel", "tau2_s2"),
     ("supply_pressure_droop", "vessel", "p_vessel", "R_Pa_s_kg"),
     ("supply_pressure_droop", "vessel", "p_vessel", "K_Pa_s2_kg2"),
-    ("supply_pressure_droop", "vessel", "p_vessel", "tau_s"),
+    ("supply_pressure_droop", "vessel", "p_vessel", "V_s_m3"),
     pytest.param("tube_dynamics", "vessel", "p_vessel", None, marks=pytest.mark.slow),
     ("pressure_dependent_friction", "cylinder_free", "x", None),
     pytest.param("frictional_lag", "cylinder_free", "x", None, marks=pytest.mark.slow),
@@ -231,9 +231,10 @@ def test_a_tube_lag_delays_a_vessel_charge_by_its_time_constant(circuit):
 def test_a_supply_droop_sags_a_choked_charge_and_its_lag_buffers_the_opening(circuit, R, K):
     """A vessel charging choked from atmosphere at a fixed opening (6 V, ~5 g/s, m = k p_in):
     the sag q settles where q = R m + K m^2 with m = k (p_s - q), and cuts the charge by
-    q / p_s; the lag T gives back the mass the inlet volume delivers after the opening,
-    k q T / (1 + g), g = (R + 2 K m) k the line's loop gain (at tau = 0 the sag follows at
-    the 2 ms floor T_0, which gives back k q T_0 / (1 + g))."""
+    q / p_s; the inlet volume's lag gives back the mass it delivers after the opening, at the
+    line's lag T(q) = sqrt((C R_d(q))^2 + T_0^2), C = V_s / (R_air T), R_d = sqrt(R^2 + 4 K q)
+    (at V_s = 0 the sag follows at the 2 ms floor T_0). A turbulent line's lag grows with the
+    sag, so it gives back less than its settled lag would: 2/3 of it for R = 0."""
     from kneeid.effects import _TUBE_FLOOR
 
     t = np.arange(0.0, 0.1, 0.005)
@@ -241,7 +242,7 @@ def test_a_supply_droop_sags_a_choked_charge_and_its_lag_buffers_the_opening(cir
     p_s = 7e5
     inp = make_inputs(t, np.full(th.shape, 6.0), th, np.full(t.shape, p_s), channel=0, volume=4e-4,
                       initial=[P_ATM, P_ATM, 0.0])
-    tau = 0.01
+    V_s = 5e-5
 
     def charge(**values):
         return np.asarray(_with(circuit, make_effect("supply_pressure_droop", values)).simulate("vessel", inp)
@@ -249,18 +250,30 @@ def test_a_supply_droop_sags_a_choked_charge_and_its_lag_buffers_the_opening(cir
 
     p0 = charge()
     p_inst = charge(R_Pa_s_kg=R, K_Pa_s2_kg2=K)
-    p_lag = charge(R_Pa_s_kg=R, K_Pa_s2_kg2=K, tau_s=tau)
+    p_lag = charge(R_Pa_s_kg=R, K_Pa_s2_kg2=K, V_s_m3=V_s)
     gain = 1.4 * 287.0 * 293.15 / 4e-4         # dP/dm of the vessel's inflow (Eq 4.4, n = kappa)
     k = (p0[1] - p0[0]) / 0.005 / gain / p_s    # the nominal choked flow over the inlet pressure
     assert 4e-3 < k * p_s < 6e-3
     # w = p_s - q solves K k^2 w^2 + (R k + 1) w - p_s = 0
     w = p_s / (1 + R * k) if K == 0 else (-(R * k + 1) + np.sqrt((R * k + 1) ** 2 + 4 * K * k**2 * p_s)) / (2 * K * k**2)
-    q, m = p_s - w, k * w
-    g = (R + 2 * K * m) * k
-    buffered = lambda T: gain * k * q * T / (1 + g)  # noqa: E731 - the mass the lag T gives back, as pressure
+    q = p_s - w
+    C = V_s / (287.0 * 293.15)
+    assert 0.004 < C * (R + 2 * K * k * w) < 0.012   # the settled lag: one the 5 ms samples resolve
+
+    def buffered(lag):
+        """The mass (as vessel pressure) the lag gives back while the sag rises, from
+        q' = (s(k (p_s - q)) - q) / T(q): the integral of k (q_settled - q) dt, taken over q
+        (for a constant T and linear s it is k q T / (1 + g), g the line's loop gain)."""
+        r = (np.arange(20_000) + 0.5) / 20_000 * q
+        mm = k * (p_s - r)
+        return gain * k * np.sum((q - r) * lag(r) / ((R + K * mm) * mm - r)) * q / 20_000
+
+    floor = lambda r: np.full_like(r, _TUBE_FLOOR)  # noqa: E731
+    line = lambda r: np.hypot(C * np.sqrt(R**2 + 4 * K * r + 1e6), _TUBE_FLOOR)  # noqa: E731
     late = slice(6, 20)                         # 30-95 ms: choked throughout, past the lags' transients
-    assert np.allclose(p_inst[late] - p0[late], -(p0[late] - P_ATM) * q / p_s + buffered(_TUBE_FLOOR), rtol=0.03)
-    extra = buffered(np.hypot(tau, _TUBE_FLOOR)) - buffered(_TUBE_FLOOR)
+    assert np.allclose(p_inst[late] - p0[late], -(p0[late] - P_ATM) * q / p_s + buffered(floor), rtol=0.03)
+    extra = buffered(line) - buffered(floor)
+    assert extra > 300.0
     assert np.allclose(p_lag[10:20] - p_inst[10:20], extra, rtol=0.03)
 
 
@@ -273,7 +286,7 @@ def test_a_supply_droop_lets_a_vessel_fill_to_supply():
     th = np.arange(0.0, 1.5, 0.01)
     inp = make_inputs(t, np.full(th.shape, 10.0), th, np.full(t.shape, 7e5), channel=0, volume=4e-4,
                       initial=[P_ATM, P_ATM, 0.0])
-    for values in ({"K_Pa_s2_kg2": 6e8, "tau_s": 0.005}, {"R_Pa_s_kg": 1e7, "K_Pa_s2_kg2": 1.3e8}):
+    for values in ({"K_Pa_s2_kg2": 6e8, "V_s_m3": 5e-5}, {"R_Pa_s_kg": 1e7, "K_Pa_s2_kg2": 1.3e8}):
         p = np.asarray(_with(thesis_circuit(), make_effect("supply_pressure_droop", values)).simulate("vessel", inp)
                        .signals["p_vessel"])
         assert abs(p[-1] - 7e5) < 500.0, values
@@ -283,10 +296,11 @@ def test_a_supply_droop_lets_a_vessel_fill_to_supply():
 def test_a_supply_droop_reports_the_orifice_area_of_its_turbulent_part():
     from kneeid.effects import SupplyPressureDroop
 
-    d = SupplyPressureDroop(R_Pa_s_kg=1e6, K_Pa_s2_kg2=6e8).derived()
+    d = SupplyPressureDroop(R_Pa_s_kg=1e6, K_Pa_s2_kg2=6e8, V_s_m3=8e-5).derived()
     rho = 7e5 / (287.0 * 293.15)
     assert d["A_s_m2"] == pytest.approx((2 * rho * 6e8) ** -0.5, rel=1e-3)   # 1.0e-5 m^2
     assert d["sag_10g_s_Pa"] == pytest.approx(1e4 + 6e4, rel=1e-12)
+    assert d["tau_10g_s_s"] == pytest.approx(8e-5 / (287.0 * 293.15) * (1e6 + 1.2e7), rel=1e-3)  # 12.4 ms
     assert "A_s_m2" not in SupplyPressureDroop(R_Pa_s_kg=1e6).derived()
 
 

@@ -143,8 +143,8 @@ def recovered_vs_truth(effects: dict, finding: dict):
         return truth["G_kg_s_Pa"], p["G_kg_s_Pa"]
     if name == "piston_leakage":
         return truth["G_AB_kg_s_Pa"], p["G_AB_kg_s_Pa"]
-    if name == "frictional_lag":
-        return truth["tau_s"], p["tau_s"]
+    if name == "frictional_lag":                           # critically damped pair of tau: equivalent delay 2 tau
+        return 2 * truth["tau_s"], p["tau_s"]
     if name == "valve_spool_dynamics":                      # 2nd-order lag: equivalent delay 2 zeta / omega_n
         return 2 * truth["zeta"] / (2 * np.pi * truth["f_n_hz"]), p["tau_s"]
     if name == "sensor_delay":

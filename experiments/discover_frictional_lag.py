@@ -47,8 +47,10 @@ def main():
     print(f"conclusion: {rep['conclusion']} (truth: frictional_lag, tau {a.tau} s)")
     lag = next((f for f in rep["findings"] if f["effect"] == "frictional_lag"), None)
     if lag and lag.get("parameters"):
-        print(f"fitted tau {lag['parameters']['tau_s']:.4f} s (+ 0.2 ms floor); truth {a.tau} s "
-              f"(second-order lag, first-order equivalent ~ {2 * a.tau:.3f} s)")
+        d = lag.get("derived", {})
+        print(f"fitted lag: equivalent delay a {lag['parameters']['tau_s']:.4f} s (+ 0.2 ms floor), "
+              f"b {lag['parameters']['tau2_s2']:.3g} s^2, zeta {d.get('zeta', float('nan')):.2f}; truth: a critically "
+              f"damped pair of {a.tau} s (equivalent delay {2 * a.tau:.3f} s, b {a.tau**2:.3g} s^2, zeta 1)")
     # Figures: 2 Hz free-rod sine before/after and the fitted friction hysteresis.
     import matplotlib
 

@@ -173,39 +173,74 @@ def _branch_params(fr: StribeckFriction, v):
 
 class FrictionalLag(AbstractEffect):
     """Friction memory in gross sliding: the Stribeck (velocity-weakening) term of Eq 4.7 is
-    evaluated at a lagged speed q, dq/dt = (|v| - q) / (tau + floor) (first-order lag, as in
-    the Hess-Soom / LuGre lag description). ``tau_s`` in s."""
+    evaluated at a lagged velocity q, the signed velocity through a second-order lag
+    b q'' + a q' + q = v (``tau_s`` = a in s, the lag's equivalent delay; ``tau2_s2`` = b in
+    s^2), the Coulomb and viscous parts and the sign at the present velocity. Armstrong-
+    Helouvry's frictional memory evaluates the Stribeck term at v(t - tau_L) (Armstrong-
+    Helouvry 1991, the seven-parameter model; Hess and Soom 1990 measured it as a lag); a
+    delay's low-order forms are the first-order lag (b = 0) and the second-order ones (a
+    critically damped pair of lags tau: a = 2 tau, b = tau^2). Lagging the signed velocity
+    takes q through zero after a reversal, as the delayed velocity does (a lag of the speed
+    |v| never returns to the static level there).
+
+    Written with the floor F = ``_TAU_FLOOR`` (0.2 ms) as A = a + F, B = b + F A, so the
+    state equations q' = r, r' = (v - q - A r) / B stay regular at b = 0 (a first-order lag
+    of ~a behind a parasitic one of ~F) and at the null a = b = 0 (two lags of ~F)."""
 
     tau_s: Array = eqx.field(converter=jnp.asarray, default=0.0)
+    tau2_s2: Array = eqx.field(converter=jnp.asarray, default=0.0)
     name: ClassVar[str] = "frictional_lag"
-    parameters: ClassVar[dict] = {"tau_s": ("nonneg", 1e-2)}
-    null: ClassVar[dict] = {"tau_s": 0.0}
-    probe: ClassVar[dict] = {"tau_s": 0.01}
+    parameters: ClassVar[dict] = {"tau_s": ("nonneg", 1e-2), "tau2_s2": ("nonneg", 1e-5)}
+    null: ClassVar[dict] = {"tau_s": 0.0, "tau2_s2": 0.0}
+    # a 10 ms delay, overdamped between a first-order lag and a critically damped pair (zeta
+    # 1.6: lags of 8.9 and 1.1 ms)
+    probe: ClassVar[dict] = {"tau_s": 0.01, "tau2_s2": 1e-5}
     configurations: ClassVar[tuple] = ("cylinder_free", "cylinder_driven")
     regimes: ClassVar[tuple] = ("acceleration", "deceleration", "velocity reversal")
 
     time_field: ClassVar[str] = "tau_s"
 
+    def resolved(self) -> bool:
+        """Resolved if the equivalent delay a or the period scale sqrt(b) reaches
+        ``_TAU_FLOOR``."""
+        return bool(max(float(self.tau_s), float(jnp.sqrt(jnp.maximum(self.tau2_s2, 0.0)))) >= _TAU_FLOOR)
+
+    def _coefficients(self):
+        A = self.tau_s + _TAU_FLOOR
+        return A, self.tau2_s2 + _TAU_FLOOR * A
+
+    def derived(self) -> dict:
+        """Natural frequency ``f_n_hz`` = 1 / (2 pi sqrt(B)) and damping ratio ``zeta`` =
+        A / (2 sqrt(B)) of the lag as integrated (floor included), and where it is damped at
+        least critically the time constants of its two real lags (``T1_s`` >= ``T2_s``)."""
+        A, B = (float(c) for c in self._coefficients())
+        out = {"f_n_hz": 1.0 / (2.0 * float(jnp.pi) * B**0.5), "zeta": A / (2.0 * B**0.5)}
+        if A * A >= 4.0 * B:
+            root = (A * A - 4.0 * B) ** 0.5
+            out |= {"T1_s": (A + root) / 2.0, "T2_s": (A - root) / 2.0}
+        return out
+
     def n_states(self, configuration):
-        return 1 if configuration in self.configurations else 0
+        return 2 if configuration in self.configurations else 0
 
     def state_scale(self, configuration):
-        return jnp.full((self.n_states(configuration),), 0.1)
+        # q in m/s; r = q' in m/s^2 (0.1 m/s over 10 ms)
+        return jnp.asarray([0.1, 10.0])[: self.n_states(configuration)]
 
     def initial_state(self, configuration, ctx):
-        return jnp.reshape(_speed(ctx["v"]), (1,))[: self.n_states(configuration)]
+        return jnp.stack([jnp.asarray(ctx["v"], float), jnp.zeros(())])[: self.n_states(configuration)]
 
     def state_rate(self, z, ctx):
-        return ((_speed(ctx["v"]) - z[0]) / (self.tau_s + _TAU_FLOOR))[None]
+        A, B = self._coefficients()
+        return jnp.stack([z[1], (ctx["v"] - z[0] - A * z[1]) / B])
 
     def friction(self, f, z, ctx):
         fr = ctx["friction_model"]
         if not isinstance(fr, StribeckFriction):
             raise TypeError("frictional_lag augments the Stribeck friction model")
         p, sat = _branch_params(fr, ctx["v"])
-        q = jnp.maximum(z[0], 0.0)
-        strib = lambda s: (p["F_sf"] - p["F_cf"]) * jnp.exp(-((jnp.maximum(s, _TINY) / p["xdot_s"]) ** p["delta"]))
-        return f + ctx["friction_scale"] * sat * (strib(q) - strib(_speed(ctx["v"])))
+        strib = lambda s: (p["F_sf"] - p["F_cf"]) * jnp.exp(-((s / p["xdot_s"]) ** p["delta"]))
+        return f + ctx["friction_scale"] * sat * (strib(_speed(z[0])) - strib(_speed(ctx["v"])))
 
 
 class Presliding(AbstractEffect):

@@ -169,6 +169,7 @@ def test_effect_parameters_are_trainable_leaves(circuit):
     pytest.param("tube_dynamics", "vessel", "p_vessel", None, marks=pytest.mark.slow),
     ("pressure_dependent_friction", "cylinder_free", "x", None),
     pytest.param("frictional_lag", "cylinder_free", "x", None, marks=pytest.mark.slow),
+    pytest.param("frictional_lag", "cylinder_free", "x", "tau2_s2", marks=pytest.mark.slow),
     pytest.param("heat_transfer", "cylinder_fixed", "p_A", None, marks=pytest.mark.slow),
 ])
 def test_gradient_of_a_candidate_parameter_matches_finite_differences(circuit, name, conf, signal, field):
@@ -320,12 +321,55 @@ def test_sensor_delay_has_finite_gradients_on_padded_times():
     assert np.isfinite(float(jax.grad(f)(0.0)))
 
 
+@pytest.mark.parametrize("lags", [None, (0.0065, 0.0055), (0.01, 0.005)])
+def test_the_frictional_lag_is_the_second_order_lag_of_the_signed_velocity(lags):
+    """b = 0: a first-order lag of ~a behind a parasitic one of ~F (F the 0.2 ms floor);
+    b = T1 T2, a = T1 + T2: the two lags T1, T2 in series. Checked against an explicit
+    cascade of first-order lags on a velocity that reverses (the lagged q must pass zero)."""
+    from scipy.integrate import solve_ivp
+
+    from kneeid.effects import _TAU_FLOOR, FrictionalLag
+
+    F = _TAU_FLOOR
+    # as integrated A = a + F, B = b + F A; lags T1, T2 in series: A = T1 + T2, B = T1 T2
+    a, b = (0.01, 0.0) if lags is None else (sum(lags) - F, lags[0] * lags[1] - F * sum(lags))
+    e = FrictionalLag(tau_s=a, tau2_s2=b)
+    v = lambda t: 0.1 * np.sin(2 * np.pi * 2.0 * t)  # noqa: E731
+    t = np.linspace(0.0, 0.5, 501)
+    z0 = np.asarray(e.initial_state("cylinder_free", {"v": v(0.0)}))
+    sol = solve_ivp(lambda tt, z: np.asarray(e.state_rate(jnp.asarray(z), {"v": v(tt)})), (0, 0.5), z0,
+                    t_eval=t, rtol=1e-10, atol=1e-12, method="LSODA")
+    A = a + F
+    B = b + F * A
+    T1 = (A + np.sqrt(A * A - 4 * B)) / 2
+    T2 = A - T1
+    if lags is not None:
+        assert (T1, T2) == pytest.approx(lags, rel=1e-6)
+    else:
+        assert T1 == pytest.approx(a, abs=1e-5) and T2 == pytest.approx(F, abs=1e-5)
+    ref = solve_ivp(lambda tt, y: [(v(tt) - y[0]) / T1, (y[0] - y[1]) / T2], (0, 0.5), [0.0, 0.0], t_eval=t,
+                    rtol=1e-10, atol=1e-12).y[1]
+    late = t > 0.2                                   # past the start's transient
+    np.testing.assert_allclose(sol.y[0][late], ref[late], atol=1e-6)
+    # steady sine response: gain and phase lag of 1 / (1 + A s + B s^2) at 2 Hz
+    w = 2 * np.pi * 2.0
+    H = 1.0 / (1.0 + 1j * w * A - B * w * w)
+    np.testing.assert_allclose(sol.y[0][late], 0.1 * np.abs(H) * np.sin(w * t[late] + np.angle(H)), atol=1e-6)
+    # the lagged velocity passes zero after the reversal (t = 0.25 s), by about the delay A
+    k = np.flatnonzero(late & (t < 0.35) & (np.sign(sol.y[0]) != np.sign(np.roll(sol.y[0], 1))))
+    assert len(k) == 1 and t[k[0]] - 0.25 == pytest.approx(-np.angle(H) / w, abs=1.5e-3)
+    d = e.derived()
+    assert d["zeta"] == pytest.approx(A / (2 * np.sqrt(B)), rel=1e-9)
+    assert d["T1_s"] == pytest.approx(T1, rel=1e-9) and d["T2_s"] == pytest.approx(T2, rel=1e-6)
+
+
 def test_time_constants_below_the_floor_are_not_resolved():
     # The diagnosis does not report a lag or delay below _TAU_FLOOR (0.2 ms) as found.
     assert not make_effect("sensor_delay", {"delay_s": [5e-6, 1.8e-5, 0.0, 6.8e-5, 9e-6]}).resolved()
     assert make_effect("sensor_delay", {"delay_s": [0.0, 0.004, 0.0, 0.0, 0.0]}).resolved()
     assert not make_effect("frictional_lag", {"tau_s": 1e-4}).resolved()
     assert make_effect("frictional_lag", {"tau_s": 0.02}).resolved()
+    assert make_effect("frictional_lag", {"tau_s": 0.0, "tau2_s2": 1e-6}).resolved()
     assert not make_effect("valve_spool_dynamics", {"tau_s": 0.0}).resolved()
     assert not make_effect("valve_spool_dynamics", {"tau_s": 1e-4, "tau2_s2": 1e-8}).resolved()
     assert make_effect("valve_spool_dynamics", {"tau_s": 0.0, "tau2_s2": 1e-6}).resolved()  # undamped 160 Hz

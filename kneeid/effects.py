@@ -147,6 +147,12 @@ class AbstractEffect(eqx.Module):
         return {}
 
 
+def _second_order_resolved(a, b) -> bool:
+    """Whether a lag b y'' + a y' + y = u is one the data resolve: its equivalent delay a or
+    its period scale sqrt(b) reaches ``_TAU_FLOOR``."""
+    return bool(max(float(a), float(jnp.sqrt(jnp.maximum(b, 0.0)))) >= _TAU_FLOOR)
+
+
 def _speed(v):
     return jnp.sqrt(v * v + _TINY**2)
 
@@ -203,7 +209,7 @@ class FrictionalLag(AbstractEffect):
     def resolved(self) -> bool:
         """Resolved if the equivalent delay a or the period scale sqrt(b) reaches
         ``_TAU_FLOOR``."""
-        return bool(max(float(self.tau_s), float(jnp.sqrt(jnp.maximum(self.tau2_s2, 0.0)))) >= _TAU_FLOOR)
+        return _second_order_resolved(self.tau_s, self.tau2_s2)
 
     def _coefficients(self):
         A = self.tau_s + _TAU_FLOOR
@@ -428,7 +434,7 @@ class ValveSpoolDynamics(AbstractEffect):
     def resolved(self) -> bool:
         """Resolved if the equivalent delay or the period scale 1/omega_n = sqrt(b) reaches
         ``_TAU_FLOOR`` (an undamped spool has a = 0)."""
-        return bool(max(float(self.tau_s), float(jnp.sqrt(jnp.maximum(self.tau2_s2, 0.0)))) >= _TAU_FLOOR)
+        return _second_order_resolved(self.tau_s, self.tau2_s2)
 
     def _coefficients(self):
         return self.tau_s + 1e-20, self.tau2_s2 + 1e-60

@@ -330,6 +330,26 @@ def bench_batching(quick=False):
             "target": "ratio <= 1"}
 
 
+class _diffrax_jump_clipping:
+    """Within this context kneeid's simulations clip their steps at the hold steps with
+    diffrax's ``PIDController(jump_ts=...)`` instead of kneeid's ``_HoldJumps`` (traced
+    functions only: jit inside it)."""
+
+    def __enter__(self):
+        import diffrax
+
+        import kneeid.circuit as kc
+
+        self._saved = kc._controller
+        kc._controller = lambda st, inp, norm=None: diffrax.PIDController(
+            rtol=st.rtol, atol=st.atol, jump_ts=inp.t_hold[1:] + inp.delay, **({} if norm is None else {"norm": norm}))
+
+    def __exit__(self, *exc):
+        import kneeid.circuit as kc
+
+        kc._controller = self._saved
+
+
 def bench_rtf(n_batch=64):
     truth = thesis_circuit()
     protos = {p.test_id: p for p in dynamic_protocols()}
@@ -343,7 +363,14 @@ def bench_rtf(n_batch=64):
                           volume=4e-4)
         f = jax.jit(lambda i, conf=conf: truth.simulate(conf, i))
         # Milliseconds per call here: the median of many calls, so that one slow call does not set it.
-        run = _timeit(lambda: jax.block_until_ready(f(inp).signals), repeats=25)
+        # The reference for kneeid's jump clipping (kneeid.circuit._HoldJumps): the same solve
+        # with diffrax's own jump_ts, which takes the same steps; both timed in turn.
+        with _diffrax_jump_clipping():
+            f_ref = jax.jit(lambda i, conf=conf: truth.simulate(conf, i))
+            f_ref(inp)
+        run_k, run_ref = _timeit_interleaved((lambda: jax.block_until_ready(f(inp).signals),
+                                              lambda: jax.block_until_ready(f_ref(inp).signals)), rounds=25)
+        run = run_k
         # Throughput: N variants of the test (command amplitude x U(0.8, 1.2)) in one vmapped
         # call, simulated seconds per wall second.
         rng = np.random.default_rng(0)
@@ -354,6 +381,7 @@ def bench_rtf(n_batch=64):
         fb = jax.jit(jax.vmap(lambda i, conf=conf: truth.simulate(conf, i).signals))
         run_b = _timeit(lambda: jax.block_until_ready(fb(batch)), repeats=2)
         out[conf] = {"simulated_s": p.duration, "run_s": run, "real_time_factor": p.duration / run,
+                     "jump_clipping_speedup": run_ref / run_k, "diffrax_jump_ts_run_s": run_ref,
                      "steps": int(f(inp).num_steps), "batch": n_batch, "batched_run_s": run_b,
                      "batched_real_time_factor": n_batch * p.duration / run_b, "target": ">= 1000"}
     t = np.arange(0, 10.0, 1e-3)
@@ -590,11 +618,15 @@ def markdown(rep):
         L.append("")
     if "rtf" in rep:
         L += ["## Real-time factor", "", "One test per call, and N variants of it in one vmapped call (simulated seconds per wall second).", "",
-              "| configuration | simulated (s) | steps | run (s) | RTF (target >= 1000) | batched N | batched run (s) | batched RTF |",
-              "|---|---|---|---|---|---|---|---|"]
+              "| configuration | simulated (s) | steps | run (s) | RTF (target >= 1000) | batched N | batched run (s) | batched RTF | with diffrax's jump_ts (s) | jump clipping speed-up |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
         for k, v in rep["rtf"].items():
             b = (f"{v['batch']} | {v['batched_run_s']:.3f} | {v['batched_real_time_factor']:.0f}" if "batch" in v else " | | ")
-            L.append(f"| {k} | {v['simulated_s']:.1f} | {v.get('steps', '')} | {v['run_s']:.4f} | {v['real_time_factor']:.0f} | {b} |")
+            j = (f"{v['diffrax_jump_ts_run_s']:.4f} | {v['jump_clipping_speedup']:.2f}x" if "jump_clipping_speedup" in v else " | ")
+            L.append(f"| {k} | {v['simulated_s']:.1f} | {v.get('steps', '')} | {v['run_s']:.4f} | {v['real_time_factor']:.0f} | {b} | {j} |")
+        L += ["", "Jump clipping: kneeid clips each step at the next hold step of the command only "
+              "(`kneeid.circuit._HoldJumps`), where diffrax's `jump_ts` compares every step with all of them; "
+              "the steps are the same (tests/test_circuit.py), both timed in turn in this run."]
         L.append("")
     if "loops" in rep:
         L += ["## Whole loops against XLA's kernel sequence", "",

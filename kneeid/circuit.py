@@ -16,8 +16,10 @@ from typing import NamedTuple
 import diffrax
 import optimistix as optx
 import equinox as eqx
+import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
 from .cylinder import Cylinder, HeatTransfer, Vessel, chamber_pressure_rate, thesis_cylinder, thesis_heat_transfer
@@ -87,6 +89,9 @@ def make_inputs(t, u_hold, t_hold, p_supply=None, *, channel=0, volume=0.0, init
                 x_fixed=0.0, delay=0.0, tube_volume=0.0, x_drive=None, p_A_drive=None,
                 p_B_drive=None, piston_area=0.0, rod_area=0.0, driven_mass=0.0) -> TestInputs:
     """Build :class:`TestInputs` with defaults for the fields a configuration does not use."""
+    if not isinstance(t_hold, jax.core.Tracer) and np.ndim(t_hold) == 1 and not np.all(np.diff(np.asarray(t_hold)) > 0):
+        # The hold steps are the solver's jump times, which _HoldJumps needs strictly increasing.
+        raise ValueError("make_inputs: t_hold (the command's hold times) must be strictly increasing")
     t = jnp.asarray(t, dtype=float)
     n = t.shape[0]
     full = lambda v, default: jnp.full((n,), default) if v is None else jnp.asarray(v, dtype=float)
@@ -465,10 +470,48 @@ class Circuit(eqx.Module):
         return Simulation(signals, result, steps)
 
 
-def _controller(settings: SolverSettings, inputs: TestInputs, norm=None) -> diffrax.PIDController:
-    """Step-size control with the hold steps of the command as jump times."""
+class _HoldJumps(diffrax.ClipStepSizeController):
+    """diffrax's jump-time clipping for strictly increasing jump times (the hold steps of the
+    command), at a constant cost per step: each step compares against the next jump only.
+
+    ``ClipStepSizeController`` compares the proposed step with every jump time and searches
+    for the next one in nested while loops at each step, for safety against other step-size
+    control. Here the PID controller is the only one, every step ends before the next jump
+    (or just after it, when bumped past it), and so the next jump's index advances by at most
+    one per step. The steps taken are the same as diffrax's. On the 5.5 s free-rod sine (550
+    jumps, 3 648 steps) the clipping cost about a third of the solve (31 against 21 ms with no
+    jump times, one core)."""
+
+    def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state):
+        keep_step, next_t0, next_t1, made_jump, inner_state, result = self.controller.adapt_step_size(
+            t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state.inner_state)
+        index, ts = controller_state.jump_info
+        t_jump = _next_jump(index, ts)
+        # As diffrax's _bump_next_t0: a step that ended just before the jump resumes just
+        # after it (two ulps, so the jump is skipped whether it is left- or right-continuous).
+        after = eqxi.nextafter(next_t0)
+        just_before, at = after == t_jump, next_t0 == t_jump
+        next_t0 = jnp.where(just_before, eqxi.nextafter(after), next_t0)
+        next_t0 = jnp.where(at, after, next_t0)
+        next_t1 = jnp.maximum(eqxi.nextafter(next_t0), next_t1)  # diffrax issue 713
+        index = index + jnp.where(next_t0 >= t_jump, 1, 0)
+        next_t1 = jnp.minimum(eqxi.prevbefore(_next_jump(index, ts)), next_t1)
+        state = eqx.tree_at(lambda s: (s.jump_info, s.inner_state), controller_state,
+                            ((index, ts), inner_state))
+        return keep_step, next_t0, next_t1, made_jump | just_before | at, state, result
+
+
+def _next_jump(index, ts):
+    """ts[index], or +inf past the last."""
+    return jnp.where(index >= ts.shape[0], jnp.inf, ts[jnp.minimum(index, ts.shape[0] - 1)])
+
+
+def _controller(settings: SolverSettings, inputs: TestInputs, norm=None) -> diffrax.AbstractStepSizeController:
+    """Step-size control (PID on the scaled state) with the hold steps of the command as jump
+    times."""
     kw = {} if norm is None else {"norm": norm}
-    return diffrax.PIDController(rtol=settings.rtol, atol=settings.atol, jump_ts=inputs.t_hold[1:] + inputs.delay, **kw)
+    return _HoldJumps(diffrax.PIDController(rtol=settings.rtol, atol=settings.atol, **kw),
+                      jump_ts=inputs.t_hold[1:] + inputs.delay)
 
 
 def simulate_sensitivities(build, s: Array, configuration: str,

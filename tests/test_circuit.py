@@ -245,3 +245,36 @@ def test_valve_tables_read_once_per_hold_give_the_same_rates(circuit, configurat
     y = plain.initial_state(configuration, inp)
     np.testing.assert_allclose(plain.rates(configuration, 0.3, y, inp, plain.prepare(inp)),
                                plain.rates(configuration, 0.3, y, inp, {}), rtol=1e-13, atol=1e-9)
+
+
+def test_hold_jump_clipping_takes_diffrax_s_steps(circuit):
+    """kneeid's constant-cost jump clipping (_HoldJumps) against diffrax's own jump_ts on a
+    free rod with a transport delay (jumps off the sample grid) and a square command: the
+    same accepted and rejected steps, so the same trajectory to the last bit."""
+    import diffrax
+
+    from kneeid.circuit import _controller
+
+    inp = square_inputs([7.0, 3.0, 6.0], [0.2, 0.25, 0.15], initial=[3e5, 3e5, 0.08], delay=1.3e-3)
+    settings = SolverSettings()
+    scale = circuit._scale("cylinder_free")
+    aux = circuit.prepare(inp)
+    y0 = circuit.initial_state("cylinder_free", inp) / scale
+
+    def solve(controller):
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(lambda t, y, a: circuit.rates("cylinder_free", t, y * scale, inp, aux) / scale),
+            diffrax.Tsit5(), inp.t[0], inp.t[-1], settings.dt0, y0, saveat=diffrax.SaveAt(ts=inp.t),
+            stepsize_controller=controller, max_steps=settings.max_steps)
+        return sol.ys, int(sol.stats["num_accepted_steps"]), int(sol.stats["num_rejected_steps"])
+
+    ours = solve(_controller(settings, inp))
+    theirs = solve(diffrax.PIDController(rtol=settings.rtol, atol=settings.atol, jump_ts=inp.t_hold[1:] + inp.delay))
+    assert ours[1:] == theirs[1:]
+    assert ours[1] > 60  # the 60 hold steps are all stepped to
+    np.testing.assert_array_equal(np.asarray(ours[0]), np.asarray(theirs[0]))
+
+
+def test_hold_times_must_increase():
+    with pytest.raises(ValueError, match="t_hold"):
+        make_inputs(np.arange(0, 0.1, 1e-3), [5.0, 6.0, 7.0], [0.0, 0.05, 0.05])

@@ -478,9 +478,9 @@ class _HoldJumps(diffrax.ClipStepSizeController):
     for the next one in nested while loops at each step, for safety against other step-size
     control. Here the PID controller is the only one, every step ends before the next jump
     (or just after it, when bumped past it), and so the next jump's index advances by at most
-    one per step. The steps taken are the same as diffrax's. On the 5.5 s free-rod sine (550
-    jumps, 3 648 steps) the clipping cost about a third of the solve (31 against 21 ms with no
-    jump times, one core)."""
+    one per step. The steps taken are the same as diffrax's; the solves of the 5.5 s vessel,
+    fixed-rod and free-rod sines (550 jumps) ran 1.2x faster than with diffrax's clipping, both
+    timed in turn (``python benchmarks/run.py --only rtf``)."""
 
     def adapt_step_size(self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state):
         keep_step, next_t0, next_t1, made_jump, inner_state, result = self.controller.adapt_step_size(

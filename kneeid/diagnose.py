@@ -1377,8 +1377,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         and the nominal parameters re-fitted as nuisance). A second effect that the first
         pass ranked low -- its signature was masked by the larger first one (measured on a
         rig with a 20 ms frictional lag and a pressure-dependent friction: the pressure
-        dependence fourth, never fitted) -- is then ranked on what the first leaves. The
-        best-scored is fitted with the first if its score test passes at ``alpha``."""
+        dependence fourth, never fitted) -- is then ranked on what the first leaves.
+        Returns the pairs to fit, in the order of the scores: the first with each other
+        candidate whose score test passes at ``alpha``, fitted one at a time until one is
+        accepted."""
         f1 = fits[(first,)]
         rest = [n for n in candidates if n != first]
         if not rest:
@@ -1394,14 +1396,13 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         _release_compiled()
         _log_ranking(rank2, log)
         given.append({"given": first, "ranking": rank2})
-        rank2_open = [r for r in rank2 if r["effect"] not in exclude]  # a pair already fitted is not refitted
-        best = rank2_open[0] if rank2_open else None
-        if best is None or not best["p_value"] < alpha:
+        passing = [r for r in rank2 if r["effect"] not in exclude  # a pair already fitted is not refitted
+                   and r["p_value"] < alpha]
+        if not passing:
             log(f"  no second candidate passes its score test at alpha = {alpha:g}")
-            return None
-        estimates[best["effect"]] = best["estimate"]
-        log(f"  fitting {best['effect']} with {first}")
-        return (first, best["effect"])
+        for r in passing:
+            estimates[r["effect"]] = r["estimate"]
+        return [(first, r["effect"]) for r in passing]
 
     def second_effect(pair) -> dict:
         """Fit ``pair`` (the concluded effect first) and test the second given the first."""
@@ -1465,10 +1466,19 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     seconds = []
     if len(acc) >= 2:
         seconds.append(second_effect(tuple(acc[:2])))
+    # The pairs of step 4b are fitted in the order of their scores until one is accepted, as
+    # single candidates are (step 4): the score is a linearisation at the first effect's fit,
+    # and the best-scored can be one that only fits the first's remainder (measured on a rig
+    # with a 20 ms frictional lag and kappa 0.15 pressure-dependent friction: given the lag a
+    # position table scored z 44.1, was fitted and rejected, and the true pressure dependence,
+    # second at z 12.1, was never fitted).
     if acc and not any(t["accepted"] for t in seconds):
-        pair = second_given(acc[0], exclude=[m for t in seconds for m in t["effects"]])
-        if pair is not None:
+        for k, pair in enumerate(second_given(acc[0], exclude=[m for t in seconds for m in t["effects"]])):
+            log(f"  {'not accepted: ' if k else ''}fitting {pair[1]} with {pair[0]}"
+                + (f", the next candidate whose score test passes at alpha = {alpha:g}" if k else ""))
             seconds.append(second_effect(pair))
+            if seconds[-1]["accepted"]:
+                break
     second = next((t for t in seconds if t["accepted"]), seconds[-1] if seconds else {})
     pair = tuple(second["effects"]) if second else None
     if second.get("accepted"):
@@ -1517,26 +1527,31 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                                   phi * max(f["correlation_train"], 1.0))
         else:
             entry["parameters"] = {}
-        fp = fits.get(pair) if pair is not None and n in pair else None
-        if fp is not None and second:
-            entry["given"] = {"effects": list(pair), "parameters": {e.name: e.values() for e in fp["circuit"].effects
-                                                                   if e.name in pair},
-                              "test": second}
+        # The pair test this finding takes part in: the first effect's is the concluded (or
+        # last) one; a second effect's its own, as step 4b may fit several.
+        mine = second if second and n == second["given"] else next(
+            (t for t in seconds if n in t["effects"] and n != t["given"]), {})
+        pair_n = tuple(mine["effects"]) if mine else None
+        fp = fits.get(pair_n) if pair_n is not None else None
+        if fp is not None:
+            entry["given"] = {"effects": list(pair_n), "parameters": {e.name: e.values() for e in fp["circuit"].effects
+                                                                     if e.name in pair_n},
+                              "test": mine}
             if f is None:  # scored given the first, fitted only with it
                 entry["parameters"] = entry["given"]["parameters"][n]
                 entry["uncertainty"] = _effect_stderr(fp["fitter"], fp["problem"], fp, n,
-                                                      second["overdispersion_train"] * max(fp["correlation_train"], 1.0))
+                                                      mine["overdispersion_train"] * max(fp["correlation_train"], 1.0))
         entry["evidence"] = _evidence(n, entry, r, mismatch, f)
-        if fp is not None and second and n != second["given"]:
+        if fp is not None and n != mine["given"]:
             r2 = next((q for g in given for q in g["ranking"] if q["effect"] == n), None)
             if r2 is not None:
-                entry["evidence"] += (f" Scored again given {second['given']}: ranked {r2['rank']} (z = {r2['z']:.1f}).")
+                entry["evidence"] += (f" Scored again given {mine['given']}: ranked {r2['rank']} (z = {r2['z']:.1f}).")
             entry["evidence"] += (
-                f" Fitted together with {second['given']}: against {second['given']} alone the likelihood-ratio "
-                f"statistic is {second['train_lr']:.1f} on the fitted tests, {second['heldout_lr']:.1f} held out and "
-                f"{second['cv_lr']:.1f} cross-validated ({second['cv_lr_without_largest_test']:.1f} without its most "
-                f"influential test) against a critical {second['critical']:.1f}, so as a second effect it is "
-                f"{'accepted' if second['accepted'] else 'not supported'}.")
+                f" Fitted together with {mine['given']}: against {mine['given']} alone the likelihood-ratio "
+                f"statistic is {mine['train_lr']:.1f} on the fitted tests, {mine['heldout_lr']:.1f} held out and "
+                f"{mine['cv_lr']:.1f} cross-validated ({mine['cv_lr_without_largest_test']:.1f} without its most "
+                f"influential test) against a critical {mine['critical']:.1f}, so as a second effect it is "
+                f"{'accepted' if mine['accepted'] else 'not supported'}.")
         findings.append(entry)
     if not conclusion_effects:
         findings.append({"effect": "none", "accepted": True, "rank": len(findings) + 1,
@@ -1552,6 +1567,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         "findings": findings,
         # Extension: the ranking of the other candidates given the accepted one (step 4b).
         "ranking_given": given,
+        # Extension: every second-effect test, in the order fitted (step 4b fits its passing
+        # candidates until one is accepted).
+        "second_effects": seconds,
         "conclusion": conclusion,
         "split": {"train": train, "heldout": held},
         "nominal_fit": {"iterations": it, "converged": bool(conv), "loss": L_nom, "loss_heldout": L_held_nom,

@@ -123,6 +123,54 @@ def test_a_second_effect_masked_by_the_first_is_scored_given_it_and_accepted_wit
     assert "improvement" in by[first]
 
 
+@pytest.mark.slow
+def test_step_4b_fits_the_next_passing_candidate_after_its_best_is_rejected(tmp_path, monkeypatch):
+    """The vessel recording of the test above (0.05 V null offset and a 4 ms p_vessel delay),
+    with step 4b's ranking given the offset reordered so that valve leakage, which the rig
+    does not have, comes first and passes its score test (a linearised score can rank a
+    candidate that only fits the first effect's remainder first). The leakage is fitted with
+    the offset and rejected; the delay, next, is then fitted and accepted, and the report
+    keeps both second-effect tests, each finding with its own."""
+    import kneeid.diagnose as dg
+    from kneeid.protocols import orifice_protocols
+    from kneeid.rig import VirtualRig
+
+    real = dg.score_candidates
+    forced = []
+
+    def leakage_first(prob, fitter, theta, states, cands, **kw):
+        ranking = real(prob, fitter, theta, states, cands, **kw)
+        if "valve_null_offset" in cands:  # step 3, untouched
+            return ranking
+        forced.append([r["effect"] for r in ranking])
+        leak = next(r for r in ranking if r["effect"] == "valve_leakage")
+        rest = [r for r in ranking if r is not leak]
+        leak = {**leak, "p_value": min(leak["p_value"], 1e-9)}
+        return [{**r, "rank": i + 1} for i, r in enumerate([leak] + rest)]
+
+    monkeypatch.setattr(dg, "score_candidates", leakage_first)
+    keep = {"orifice_A_charge_5p4", "orifice_A_charge_7p0", "orifice_B_discharge_5p4", "orifice_A_discharge_4p6",
+            "orifice_B_charge_4p6", "orifice_B_discharge_7p0"}
+    protos = [p for p in orifice_protocols() if p.test_id in keep]
+    rec = VirtualRig(effects={"valve_null_offset": {"offset_V": 0.05},
+                              "sensor_delay": {"signal": "p_vessel", "delay_s": 0.004}},
+                     seed=6).record(protos, output_rate_hz=200.0)
+    rep = dg.diagnose(rec, tmp_path, candidates=["valve_null_offset", "valve_leakage", "sensor_delay"], top=1,
+                      rivals=0, max_steps=6, candidate_steps=5, log=lambda s: None, plots=False)
+    assert forced, "step 4b was not reached"
+    assert rep["conclusion"] == "valve_null_offset+sensor_delay"
+    tests = rep["second_effects"]
+    assert [t["effects"] for t in tests] == [["valve_null_offset", "valve_leakage"],
+                                            ["valve_null_offset", "sensor_delay"]]
+    assert not tests[0]["accepted"] and tests[0]["cv_lr"] < tests[0]["critical"]
+    assert tests[1]["accepted"] and tests[1]["cv_lr"] > tests[1]["critical"]
+    by = {f["effect"]: f for f in rep["findings"]}
+    assert by["valve_leakage"]["given"]["test"] == tests[0] and not by["valve_leakage"]["accepted"]
+    assert by["sensor_delay"]["given"]["test"] == tests[1] and by["sensor_delay"]["accepted"]
+    assert by["valve_null_offset"]["given"]["test"] == tests[1]
+    assert by["sensor_delay"]["parameters"]["delay_s"][0] == pytest.approx(0.004, rel=0.3)
+
+
 def test_influence_check_takes_away_the_most_influential_tests_gain_only():
     """The cross-validated LR less its largest single-test share: the clean bundled data's
     valve leakage (one test 76.5 of 77.2, cross-validated 38.1 with the held-out tests) drops

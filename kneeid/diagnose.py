@@ -629,7 +629,13 @@ def null_refit(tr: _Fitter, cp: _Problem, combo, theta, states, steps: int, log=
     the bundled (null) recording, a 7-node position table fitted a uniform 0.5 % friction
     scale and its removal raised the loss from 18 846 to 20 607. ``keep``: effects of the fit
     that stay (at their fitted values, trained in the re-fit, and part of the nuisance the
-    projection moves): the first effect re-fitted from a pair's fit without the second."""
+    projection moves): the first effect re-fitted from a pair's fit without the second.
+
+    The projection is a linearisation; where it fits worse than the effect set to its null
+    with the nuisance left as they are (both by one loss evaluation), the re-fit starts from
+    the latter (measured on a rig with a 30 ms frictional lag: from presliding's fit the
+    projected start had a loss of 1.48e7 against the control fit's 16 707, its free-rod
+    windows ran to the solver's step budget, and 8 re-fit iterations took ~1 000 s to 1.30e7)."""
     lm = tr.lm(tuple(keep) + tuple(n for n in combo if n not in keep))
     P = len(cp.names)
     th = np.asarray(theta, float).copy()
@@ -637,6 +643,10 @@ def null_refit(tr: _Fitter, cp: _Problem, combo, theta, states, steps: int, log=
     eff = np.concatenate([cp.effect_slices[n] for n in combo])
     null = _theta_at(cp, {n: LIBRARY[n].null for n in combo})
     d_e = null[eff] - th[eff]
+    lo, hi = cp.param.bounds()
+    plain = full.copy()
+    plain[eff] = null[eff]
+    plain[:P] = np.clip(plain[:P], lo, hi)
     if lm.last_data is not None and len(lm.last_data[2]) == len(full):
         A = lm.last_data[2].copy()
         A[P:, P:] += np.diag(lm.prior_w)
@@ -658,8 +668,13 @@ def null_refit(tr: _Fitter, cp: _Problem, combo, theta, states, steps: int, log=
             d_n[ok] = -np.linalg.solve(Ass, A[np.ix_(sub, eff)] @ d_e)
         full[nuis] += d_n
     full[eff] = null[eff]
-    lo, hi = cp.param.bounds()
     full[:P] = np.clip(full[:P], lo, hi)
+    if not np.array_equal(full, plain):
+        L_proj, L_plain = lm.loss(jnp.asarray(full)), lm.loss(jnp.asarray(plain))
+        if not L_proj <= L_plain:  # inf or nan too
+            log(f"projected start {L_proj:.1f} worse than the effect dropped with the nuisance as fitted "
+                f"{L_plain:.1f}: starting from the latter")
+            full = plain
     th0 = full[:P]
     st0 = dict(zip(lm.local_names, full[P:].tolist()))
     if steps > 0:

@@ -579,6 +579,42 @@ def test_null_refit_hands_an_effect_the_nominal_model_can_express_back_to_the_nu
     assert L2 < 1.1 * L
 
 
+def test_null_refit_starts_from_the_effect_dropped_where_the_projection_fits_worse():
+    """The same recording and table, now with the Stribeck levels at the thesis values: the
+    table's uniform 3 % is a friction excess the nuisance did not compensate, so the effect
+    set to its null with the nuisance as they are is the better start, and the projection,
+    which raises the levels by about 3 % to make up for the table it drops, fits worse.
+    null_refit then starts from the former (checked by one loss each); the test above is the
+    case where the projection wins. Measured: the point 8 434, the effect dropped 1 652, the
+    projection 8 271."""
+    from kneeid import thesis_circuit
+    from kneeid.diagnose import _Fitter, _problem, _theta_at, null_refit
+    from kneeid.fit import _sigmas
+    from kneeid.protocols import friction_protocols
+    from kneeid.rig import VirtualRig
+
+    protos = [p for p in friction_protocols() if p.test_id == "friction_07"]
+    rec = VirtualRig(seed=3).record(protos, output_rate_hz=100.0)
+    ids = list(rec.tests)
+    name = "position_dependent_friction"
+    prob = _problem(thesis_circuit(), [name])
+    tr = _Fitter(prob, rec, ids, _sigmas(rec, ids), 1.0)
+    free = (name,)
+    idx = prob.effect_slices[name]
+    th = _theta_at(prob, {name: {"c": [0.03] * 7}})
+    tr.lm(free).normal_equations(tr.full(th, {}, free))            # the linearisation at the point
+    plain = th.copy()
+    plain[idx] = _theta_at(prob, {})[idx]
+    L_plain = tr.loss(plain, {}, ())
+    lines = []
+    th0, st0 = null_refit(tr, prob, free, th, {}, 0, lines.append)
+    assert np.array_equal(th0, plain)
+    assert tr.loss(th0, st0, ()) == pytest.approx(L_plain, rel=1e-12)
+    [line] = lines
+    L_proj = float(line.split()[2])
+    assert L_proj > 1.2 * L_plain
+
+
 def test_the_first_effect_refitted_from_a_pairs_fit_keeps_it_and_hands_the_second_to_the_nuisance():
     """``null_refit(..., keep=(first,))``: from a pair's point -- a frictional lag and a
     uniform position table that, with the Stribeck levels divided by 1.1, is a friction scale

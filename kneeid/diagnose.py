@@ -1399,7 +1399,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         f1 = fits[(first,)]
         rest = [n for n in candidates if n != first]
         if not rest:
-            return None
+            return []
         log(f"step 4b: the other candidates scored again, given {first}")
         cp2 = _problem(f1["circuit"], [first] + rest)
         th2 = _transfer(f1["theta"], f1["problem"].names, cp2.names, _theta_at(cp2, {}))

@@ -63,6 +63,21 @@ def test_split_holds_out_part_of_every_configuration():
     assert diagnosis_split(Recording(tests=tests)) == (train, held)
 
 
+def _vessel_recording(effects: dict, seed: int):
+    """Six vessel tests (both channels, charge and discharge, three supply levels) from the
+    virtual rig concealing ``effects``, at 200 Hz."""
+    from kneeid.protocols import orifice_protocols
+    from kneeid.rig import VirtualRig
+
+    keep = {"orifice_A_charge_5p4", "orifice_A_charge_7p0", "orifice_B_discharge_5p4", "orifice_A_discharge_4p6",
+            "orifice_B_charge_4p6", "orifice_B_discharge_7p0"}
+    protos = [p for p in orifice_protocols() if p.test_id in keep]
+    return VirtualRig(effects=effects, seed=seed).record(protos, output_rate_hz=200.0)
+
+
+_OFFSET_AND_DELAY = {"valve_null_offset": {"offset_V": 0.05}, "sensor_delay": {"signal": "p_vessel", "delay_s": 0.004}}
+
+
 @pytest.mark.slow
 def test_a_concealed_valve_null_offset_is_found_modelled_and_accepted(tmp_path):
     """Vessel tests only, three candidates: the hidden 0.05 V null offset ranks first, is
@@ -70,13 +85,8 @@ def test_a_concealed_valve_null_offset_is_found_modelled_and_accepted(tmp_path):
     import json
 
     from kneeid.diagnose import diagnose
-    from kneeid.protocols import orifice_protocols
-    from kneeid.rig import VirtualRig
 
-    keep = {"orifice_A_charge_5p4", "orifice_A_charge_7p0", "orifice_B_discharge_5p4", "orifice_A_discharge_4p6",
-            "orifice_B_charge_4p6", "orifice_B_discharge_7p0"}
-    protos = [p for p in orifice_protocols() if p.test_id in keep]
-    rec = VirtualRig(effects={"valve_null_offset": {"offset_V": 0.05}}, seed=5).record(protos, output_rate_hz=200.0)
+    rec = _vessel_recording({"valve_null_offset": {"offset_V": 0.05}}, seed=5)
     rep = diagnose(rec, tmp_path, candidates=["valve_null_offset", "valve_leakage", "sensor_delay"], top=2,
                    max_steps=6, candidate_steps=5, log=lambda s: None, plots=True)
     top = next(f for f in rep["findings"] if f["rank"] == 1)
@@ -104,15 +114,8 @@ def test_a_second_effect_masked_by_the_first_is_scored_given_it_and_accepted_wit
     5x finer than the samples, and block-averaging the delayed signal as the rig's
     decimation does, both left it at 3 ms)."""
     from kneeid.diagnose import diagnose
-    from kneeid.protocols import orifice_protocols
-    from kneeid.rig import VirtualRig
 
-    keep = {"orifice_A_charge_5p4", "orifice_A_charge_7p0", "orifice_B_discharge_5p4", "orifice_A_discharge_4p6",
-            "orifice_B_charge_4p6", "orifice_B_discharge_7p0"}
-    protos = [p for p in orifice_protocols() if p.test_id in keep]
-    rec = VirtualRig(effects={"valve_null_offset": {"offset_V": 0.05},
-                              "sensor_delay": {"signal": "p_vessel", "delay_s": 0.004}},
-                     seed=6).record(protos, output_rate_hz=200.0)
+    rec = _vessel_recording(_OFFSET_AND_DELAY, seed=6)
     rep = diagnose(rec, tmp_path, candidates=["valve_null_offset", "valve_leakage", "sensor_delay"], top=1, rivals=0,
                    max_steps=6, candidate_steps=5, log=lambda s: None, plots=False)
     [given] = rep["ranking_given"]
@@ -139,8 +142,6 @@ def test_step_4b_fits_the_next_passing_candidate_after_its_best_is_rejected(tmp_
     the offset and rejected; the delay, next, is then fitted and accepted, and the report
     keeps both second-effect tests, each finding with its own."""
     import kneeid.diagnose as dg
-    from kneeid.protocols import orifice_protocols
-    from kneeid.rig import VirtualRig
 
     real = dg.score_candidates
     forced = []
@@ -156,12 +157,7 @@ def test_step_4b_fits_the_next_passing_candidate_after_its_best_is_rejected(tmp_
         return [{**r, "rank": i + 1} for i, r in enumerate([leak] + rest)]
 
     monkeypatch.setattr(dg, "score_candidates", leakage_first)
-    keep = {"orifice_A_charge_5p4", "orifice_A_charge_7p0", "orifice_B_discharge_5p4", "orifice_A_discharge_4p6",
-            "orifice_B_charge_4p6", "orifice_B_discharge_7p0"}
-    protos = [p for p in orifice_protocols() if p.test_id in keep]
-    rec = VirtualRig(effects={"valve_null_offset": {"offset_V": 0.05},
-                              "sensor_delay": {"signal": "p_vessel", "delay_s": 0.004}},
-                     seed=6).record(protos, output_rate_hz=200.0)
+    rec = _vessel_recording(_OFFSET_AND_DELAY, seed=6)
     rep = dg.diagnose(rec, tmp_path, candidates=["valve_null_offset", "valve_leakage", "sensor_delay"], top=1,
                       rivals=0, max_steps=6, candidate_steps=5, log=lambda s: None, plots=False)
     assert forced, "step 4b was not reached"

@@ -17,9 +17,8 @@ import argparse
 import numpy as np
 
 from kneeid.friction import thesis_friction
+from kneeid.gas import P_ATM
 from kneeid.recording import read_recording
-
-P_ATM = 101325.0
 
 
 def samples(rec, smooth: int = 5):

@@ -110,11 +110,13 @@ def test_a_second_effect_masked_by_the_first_is_scored_given_it_and_accepted_wit
     The delay reads low, 2.6-3.1 ms (5 and 20 pair iterations alike), and not because of the
     fit: the model with the rig's own tables and offset, only the sensor offsets re-fitted,
     fits this recording best near 3 ms (loss 3 906 at 3 ms, 4 221 at 4 ms, 6 628 at 5 ms); on
-    the same protocols captured at 1 kHz it is least at 4 ms. The cause is the fit's residual
-    grid: every 4th sample (50 Hz, ``make_windows(residual_rate=50)``), always 2 ms past a
-    10 ms hold step; with every sample a residual the same scan is least at 4 ms (8 476,
-    against 11 755 at 3 ms). The sensor model is not it: a save grid 5x finer than the
-    samples and the rig decimating by picking instead of averaging left it at 3 ms."""
+    the same protocols captured at 1 kHz it is least at 4 ms. The cause is the prior on each
+    window's initial state, centred on the measured first sample, which a delayed sensor
+    reports from d earlier: with it 100x weaker the scan is least at 4 ms (3 209, against
+    3 587 at 3 ms), and so it is with every sample a residual instead of every 4th (the data
+    outweigh the prior: 8 476 against 11 755). The sensor model is not it: a save grid 5x
+    finer than the samples and the rig decimating by picking instead of averaging left it
+    at 3 ms."""
     from kneeid.diagnose import diagnose
 
     rec = _vessel_recording(_OFFSET_AND_DELAY, seed=6)

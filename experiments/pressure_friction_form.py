@@ -40,14 +40,15 @@ def equivalent_kappa(v, p_g, kappa_rig: float, branch, grid=np.linspace(0.0, 0.5
     sp, p = np.abs(v), p_g / 5e5
     st = np.exp(-((sp / float(branch.xdot_s)) ** float(branch.delta)))
     sc = 1.0 + kappa_rig * (p + 1e-12) ** 0.8
-    F = float(branch.F_cf) * sc + float(branch.C_vf) * sp + (float(branch.F_sf) - float(branch.F_cf)) * sc * st
+    viscous = float(branch.C_vf) * sp
+    F = sc * (np.asarray(branch.magnitude(sp)) - viscous) + viscous  # Eq 4.7 with F_s, F_c scaled
     basis = np.stack([np.ones_like(sp), sp, st], 1)
     cost = []
     for k in grid:
         A = (1.0 + k * p)[:, None] * basis
         c = np.linalg.lstsq(A, F, rcond=None)[0]
         cost.append(float(np.sum((A @ c - F) ** 2)))
-    return float(grid[int(np.argmin(cost))]), float(np.mean(float(branch.C_vf) * sp / F))
+    return float(grid[int(np.argmin(cost))]), float(np.mean(viscous / F))
 
 
 def main():

@@ -209,6 +209,23 @@ class Circuit(eqx.Module):
             ctx["piston_force"] = self.cylinder.piston_force(inputs.initial[0], inputs.initial[1])
         return jnp.concatenate([base] + [e.initial_state(configuration, ctx) for e in self.effects])
 
+    def sensed_initial(self, configuration: str, inputs: TestInputs, recorded: dict) -> Array:
+        """``inputs.initial`` with its measured states (pressures, position) read from the
+        ``recorded`` series (signal -> samples at ``inputs.t``) passed back through the
+        effects' sensors (:meth:`AbstractEffect.unobserve`, last effect first): the state a
+        sensor offset or delay reports as the recording's first sample. The velocity (not
+        measured) is kept."""
+        states = {"vessel": ("p_vessel",), "cylinder_fixed": ("p_A", "p_B"),
+                  "cylinder_free": ("p_A", "p_B", "x")}.get(configuration, ())
+        series = {k: recorded[k] for k in states if k in recorded}
+        for e in reversed(self.effects):
+            series = e.unobserve(inputs.t, series)
+        init = inputs.initial
+        for i, k in enumerate(states):
+            if k in series:
+                init = init.at[i].set(series[k][0])
+        return init
+
     def prepare(self, inputs: TestInputs) -> dict:
         """What is computed once per simulation: the effects' ``AbstractEffect.prepare`` and,
         where no effect changes the command the valve sees, the valve's table parameters at

@@ -137,6 +137,13 @@ class AbstractEffect(eqx.Module):
     def observe(self, t, signals: dict) -> dict:
         return signals
 
+    def unobserve(self, t, signals: dict) -> dict:
+        """The inverse of :meth:`observe` on recorded series (as far as it has one): what
+        the state was, from what the sensors report. A fit starts each window from the
+        recorded signals passed back through every effect's sensor (last effect first), so
+        the window-state prior is centred on the state, not on a stale or biased reading."""
+        return signals
+
     def values(self) -> dict:
         """Current parameter values (SI), by field name."""
         return {k: jnp.asarray(getattr(self, k)).tolist() for k in self.parameters}
@@ -703,6 +710,15 @@ class SensorDelay(AbstractEffect):
     time_field: ClassVar[str] = "delay_s"
 
     def observe(self, t, signals):
+        return self._shift(t, signals, -1.0)
+
+    def unobserve(self, t, signals):
+        # The state at t is reported at t + d. Before the first sample a delayed sensor
+        # reports history no window simulates: the state at a window's start is the
+        # recording d later, not its first sample.
+        return self._shift(t, signals, 1.0)
+
+    def _shift(self, t, signals, sign):
         out = dict(signals)
         # Batches pad shorter tests by repeating their last time: those knots (only) are
         # nudged apart so the interpolation never sees repeated knots; nudging every knot moved
@@ -711,7 +727,7 @@ class SensorDelay(AbstractEffect):
         t_safe = t + 1e-9 * jnp.cumsum(repeated)
         for k, name in enumerate(DELAY_SIGNALS):
             if name in out:
-                out[name] = jnp.interp(t - self.delay_s[k], t_safe, out[name])
+                out[name] = jnp.interp(t + sign * self.delay_s[k], t_safe, out[name])
         return out
 
 
@@ -742,10 +758,16 @@ class SensorOffsets(AbstractEffect):
         return p_s - self.o_p_supply
 
     def observe(self, t, signals):
+        return self._add(signals, 1.0)
+
+    def unobserve(self, t, signals):
+        return self._add(signals, -1.0)
+
+    def _add(self, signals, sign):
         out = dict(signals)
         for name in ("p_vessel", "p_A", "p_B", "x", "F"):
             if name in out:
-                out[name] = out[name] + getattr(self, f"o_{name}")
+                out[name] = out[name] + sign * getattr(self, f"o_{name}")
         return out
 
 

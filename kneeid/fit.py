@@ -511,8 +511,10 @@ def _initial_state_block(conf: str, names: tuple, settings: SolverSettings):
         scale = jnp.asarray(_STATE_SCALE[:n_loc])
 
         def block(z, c, inputs, targets, mask, sig):
+            base = c.sensed_initial(conf, inputs, targets)
+
             def build(s):
-                return c, eqx.tree_at(lambda i: i.initial, inputs, inputs.initial.at[:n_loc].add(scale * s))
+                return c, eqx.tree_at(lambda i: i.initial, inputs, base.at[:n_loc].add(scale * s))
 
             sim, jac = simulate_sensitivities(build, z, conf, settings)
             res = jnp.concatenate([jnp.where(mask, (sim.signals[k] - targets[k]) / sig[k], 0.0) for k in names])
@@ -522,6 +524,12 @@ def _initial_state_block(conf: str, names: tuple, settings: SolverSettings):
         axes = (0, None, 0, 0, 0, 0)
         _INIT_FNS[key] = over_devices(jax.jit(jax.vmap(block, in_axes=axes)), axes)
     return _INIT_FNS[key]
+
+
+@eqx.filter_jit
+def _sensed_initials(circuit: Circuit, conf: str, inputs: TestInputs, targets: dict) -> jax.Array:
+    """:meth:`Circuit.sensed_initial` of a batch of tests (``inputs``, ``targets`` stacked)."""
+    return jax.vmap(lambda i, tg: circuit.sensed_initial(conf, i, tg))(inputs, targets)
 
 
 def estimate_initial_states(circuit: Circuit, rec: Recording, test_ids, horizon: float = 0.5,
@@ -604,7 +612,7 @@ def estimate_initial_states(circuit: Circuit, rec: Recording, test_ids, horizon:
                 A = J_ok[i].T @ J_ok[i] + np.diag(1.0 / prior[i] ** 2)
                 g = J_ok[i].T @ r_ok[i] + z_ok[i] / prior[i] ** 2
                 z[i] = z_ok[i] - np.linalg.solve(A + lam[i] * np.diag(np.diag(A)), g)
-        init = np.asarray(inputs.initial).copy()
+        init = np.array(_sensed_initials(circuit, conf, inputs, targets))
         init[:, :n_loc] += z_ok * _STATE_SCALE[:n_loc]
         for i, tid in enumerate(ids):
             out[tid] = init[i]
@@ -901,7 +909,7 @@ def _window_functions(param, conf, settings, names, P):
 
     def r(theta_ext, base, sig, inputs, targets, mask, local):
         c = param.unpack(theta_ext[:P], base)
-        init = inputs.initial.at[:n_loc].add(scale * theta_ext[local])
+        init = c.sensed_initial(conf, inputs, targets).at[:n_loc].add(scale * theta_ext[local])
         sim = c.simulate(conf, eqx.tree_at(lambda i: i.initial, inputs, init), settings)
         res = jnp.concatenate([jnp.where(mask, (sim.signals[k] - targets[k]) / sig[k], 0.0) for k in names])
         return res, sim.result
@@ -909,8 +917,9 @@ def _window_functions(param, conf, settings, names, P):
     def block(theta_ext, base, sig, inputs, targets, mask, index, loc):
         def build(s):
             te = theta_ext.at[index].set(s)
-            init = inputs.initial.at[:n_loc].add(scale * te[loc])
-            return param.unpack(te[:P], base), eqx.tree_at(lambda i: i.initial, inputs, init)
+            c = param.unpack(te[:P], base)
+            init = c.sensed_initial(conf, inputs, targets).at[:n_loc].add(scale * te[loc])
+            return c, eqx.tree_at(lambda i: i.initial, inputs, init)
 
         sim, jac = simulate_sensitivities(build, theta_ext[index], conf, settings)
         res = jnp.concatenate([jnp.where(mask, (sim.signals[k] - targets[k]) / sig[k], 0.0) for k in names])

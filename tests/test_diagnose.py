@@ -105,18 +105,14 @@ def test_a_second_effect_masked_by_the_first_is_scored_given_it_and_accepted_wit
     """Vessel tests concealing a 0.05 V null offset and a 4 ms delay of the vessel pressure,
     only the best-scored candidate fitted (top 1, no rival): the offset is accepted, the
     others are scored again at its fit (step 4b), the delay comes first there, and is fitted
-    with the offset and accepted as the second effect, its delay between 2 and 4.5 ms.
+    with the offset and accepted as the second effect, its delay within 10 % of 4 ms.
 
-    The delay reads low, 2.6-3.1 ms (5 and 20 pair iterations alike), and not because of the
-    fit: the model with the rig's own tables and offset, only the sensor offsets re-fitted,
-    fits this recording best near 3 ms (loss 3 906 at 3 ms, 4 221 at 4 ms, 6 628 at 5 ms); on
-    the same protocols captured at 1 kHz it is least at 4 ms. The cause is the prior on each
-    window's initial state, centred on the measured first sample, which a delayed sensor
-    reports from d earlier: with it 100x weaker the scan is least at 4 ms (3 209, against
-    3 587 at 3 ms), and so it is with every sample a residual instead of every 4th (the data
-    outweigh the prior: 8 476 against 11 755). The sensor model is not it: a save grid 5x
-    finer than the samples and the rig decimating by picking instead of averaging left it
-    at 3 ms."""
+    Measured: 3.88 ms (se 0.013 ms), offset 0.0500 V. Before the window starts were read
+    through the sensors (:meth:`kneeid.circuit.Circuit.sensed_initial`) the delay read
+    2.6-3.1 ms: each window's initial-state prior was centred on the first sample, which a
+    delayed sensor reports from d earlier. The model with the rig's own tables and offset,
+    only the sensor offsets re-fitted, was then best at 3 ms (loss 3 906, 4 221 at 4 ms); now
+    at 4 ms (3 136, against 3 655 at 3 ms and 3 829 at 4.5 ms)."""
     from kneeid.diagnose import diagnose
 
     rec = _vessel_recording(_OFFSET_AND_DELAY, seed=6)
@@ -129,7 +125,7 @@ def test_a_second_effect_masked_by_the_first_is_scored_given_it_and_accepted_wit
     assert given["ranking"][0]["effect"] == second
     assert rep["conclusion"] == f"{first}+{second}"
     by = {f["effect"]: f for f in rep["findings"]}
-    assert 0.002 < by["sensor_delay"]["parameters"]["delay_s"][0] < 0.0045  # p_vessel first
+    assert by["sensor_delay"]["parameters"]["delay_s"][0] == pytest.approx(0.004, rel=0.1)  # p_vessel first
     se = by["sensor_delay"]["uncertainty"]["delay_s_se"]
     assert 0.0 < se[0] < 0.3 * 0.004 and all(np.isnan(v) for v in se[1:])  # only p_vessel recorded
     assert by["valve_null_offset"]["parameters"]["offset_V"] == pytest.approx(0.05, rel=0.3)
@@ -175,7 +171,7 @@ def test_step_4b_fits_the_next_passing_candidate_after_its_best_is_rejected(tmp_
     assert by["valve_leakage"]["given"]["test"] == tests[0] and not by["valve_leakage"]["accepted"]
     assert by["sensor_delay"]["given"]["test"] == tests[1] and by["sensor_delay"]["accepted"]
     assert by["valve_null_offset"]["given"]["test"] == tests[1]
-    assert 0.002 < by["sensor_delay"]["parameters"]["delay_s"][0] < 0.0045  # reads low: see the test above
+    assert by["sensor_delay"]["parameters"]["delay_s"][0] == pytest.approx(0.004, rel=0.1)
 
 
 def test_influence_check_takes_away_the_most_influential_tests_gain_only():

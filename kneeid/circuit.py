@@ -212,9 +212,9 @@ class Circuit(eqx.Module):
     def sensed_initial(self, configuration: str, inputs: TestInputs, recorded: dict) -> Array:
         """``inputs.initial`` with its measured states (pressures, position) read from the
         ``recorded`` series (signal -> samples at ``inputs.t``) passed back through the
-        effects' sensors (:meth:`AbstractEffect.unobserve`, last effect first): the state a
-        sensor offset or delay reports as the recording's first sample. The velocity (not
-        measured) is kept."""
+        effects' sensors (:meth:`AbstractEffect.unobserve`, last effect first): a delayed
+        sensor's first sample is the state of d before ``inputs.t[0]``, the state at it is
+        the recording d later. The velocity (not measured) is kept."""
         states = {"vessel": ("p_vessel",), "cylinder_fixed": ("p_A", "p_B"),
                   "cylinder_free": ("p_A", "p_B", "x")}.get(configuration, ())
         series = {k: recorded[k] for k in states if k in recorded}

@@ -758,17 +758,18 @@ class SensorOffsets(AbstractEffect):
         return p_s - self.o_p_supply
 
     def observe(self, t, signals):
-        return self._add(signals, 1.0)
-
-    def unobserve(self, t, signals):
-        return self._add(signals, -1.0)
-
-    def _add(self, signals, sign):
         out = dict(signals)
         for name in ("p_vessel", "p_A", "p_B", "x", "F"):
             if name in out:
-                out[name] = out[name] + sign * getattr(self, f"o_{name}")
+                out[name] = out[name] + getattr(self, f"o_{name}")
         return out
+
+    # No unobserve: a window still starts from the offset reading, so the window-state prior
+    # (a few noise levels per window) holds the offsets near zero. Subtracting them there too
+    # left them to the dynamics alone, where the p_A and p_B offsets trade against a valve
+    # null offset on the fixed rod's balances: on a rig with a +12 mV null offset and a 5 ms
+    # p_B delay the null offset then read 4.4 mV and was rejected (12.0 mV and accepted with
+    # them kept, at 56246ca). Offsets beyond a few noise levels want an explicit prior.
 
 
 #: The candidate library, one class per vocabulary effect.

@@ -281,30 +281,31 @@ def test_hold_times_must_increase():
 
 
 def test_window_starts_read_the_recording_through_the_sensors(circuit):
-    """A window starting mid-charge, recorded by a vessel sensor with a 300 Pa offset and a
-    4 ms delay: its first sample reports the state of 4 ms before the window, 300 Pa high.
-    :meth:`Circuit.sensed_initial` reads the state at the window's start (the recording 4 ms
-    later, less the offset), and the circuit with those sensors simulated from it reproduces
-    the recording from 4 ms on; with no sensor effect it is the first sample itself."""
+    """A window starting mid-charge, recorded by a vessel sensor with a 4 ms delay: its first
+    sample reports the state of 4 ms before the window. :meth:`Circuit.sensed_initial` reads
+    the state at the window's start (the recording 4 ms later), and the circuit with that
+    sensor simulated from it reproduces the recording from 4 ms on. A sensor offset is not
+    taken out of the start (the window-state prior then holds it near zero); with no delay
+    the start is the first sample itself."""
     from kneeid.effects import SensorDelay, SensorOffsets
 
     full = square_inputs([8.0], [0.3], channel=0, volume=4e-4, initial=[P_ATM, P_ATM, 0.0])
     p = np.asarray(circuit.simulate("vessel", full).signals["p_vessel"])
     t = np.asarray(full.t)
-    d, o = 0.004, 300.0
-    recorded = np.interp(t - d, t, p) + o
+    d = 0.004
+    recorded = np.interp(t - d, t, p)
     k0 = 50                                       # the window starts at 50 ms, mid-charge
     tw = t[k0:]
     win = square_inputs([8.0], [0.3], channel=0, volume=4e-4, initial=[recorded[k0], P_ATM, 0.0])
     win = eqx.tree_at(lambda i: (i.t, i.p_supply), win, (jnp.asarray(tw), win.p_supply[k0:]))
-    sensed = eqx.tree_at(lambda c: c.effects, circuit,
-                         (SensorOffsets(o_p_vessel=o), SensorDelay(delay_s=jnp.array([d, 0.0, 0.0, 0.0, 0.0]))))
-    init = np.asarray(sensed.sensed_initial("vessel", win, {"p_vessel": jnp.asarray(recorded[k0:])}))
-    assert abs(recorded[k0] - p[k0]) > 1e4        # the first sample: stale (32 kPa) and offset
+    rec = {"p_vessel": jnp.asarray(recorded[k0:])}
+    delayed = eqx.tree_at(lambda c: c.effects, circuit, (SensorDelay(delay_s=jnp.array([d, 0.0, 0.0, 0.0, 0.0])),))
+    init = np.asarray(delayed.sensed_initial("vessel", win, rec))
+    assert abs(recorded[k0] - p[k0]) > 1e4        # the first sample: 32 kPa stale
     assert init[0] == pytest.approx(p[k0], abs=5.0)
     np.testing.assert_array_equal(init[1:], np.asarray(win.initial)[1:])
-    sim = sensed.simulate("vessel", eqx.tree_at(lambda i: i.initial, win, jnp.asarray(init)))
+    sim = delayed.simulate("vessel", eqx.tree_at(lambda i: i.initial, win, jnp.asarray(init)))
     late = tw >= tw[0] + d
     np.testing.assert_allclose(np.asarray(sim.signals["p_vessel"])[late], recorded[k0:][late], atol=1.0)
-    plain = np.asarray(circuit.sensed_initial("vessel", win, {"p_vessel": jnp.asarray(recorded[k0:])}))
-    np.testing.assert_array_equal(plain, np.asarray(win.initial))
+    for c in (circuit, eqx.tree_at(lambda c: c.effects, circuit, (SensorOffsets(o_p_vessel=300.0),))):
+        np.testing.assert_array_equal(np.asarray(c.sensed_initial("vessel", win, rec)), np.asarray(win.initial))

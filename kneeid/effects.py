@@ -140,8 +140,9 @@ class AbstractEffect(eqx.Module):
     def unobserve(self, t, signals: dict) -> dict:
         """The inverse of :meth:`observe` on recorded series (as far as it has one): what
         the state was, from what the sensors report. A fit starts each window from the
-        recorded signals passed back through every effect's sensor (last effect first), so
-        the window-state prior is centred on the state, not on a stale or biased reading."""
+        recorded signals passed back through every effect's sensor (last effect first,
+        :meth:`kneeid.circuit.Circuit.sensed_initial`), so the window-state prior is centred
+        on the state, not on a delayed sensor's stale reading."""
         return signals
 
     def values(self) -> dict:

@@ -22,24 +22,34 @@ from kneeid.batch import use_cpu_cores  # noqa: E402
 use_cpu_cores()  # one host CPU device per core, before JAX starts its backend
 
 from kneeid.diagnose import diagnose  # noqa: E402
-from kneeid.importers import import_zillen  # noqa: E402
+from kneeid.importers import ZILLEN_NAME, import_zillen  # noqa: E402
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("folder", nargs="?", default=str(Path(__file__).resolve().parents[2] / "shared" / "real-data" / "zillen-seal-friction"))
     ap.add_argument("--out", default="out/zillen_diagnosis")
-    ap.add_argument("--seals", nargs="*", default=["O-ring", "PK", "NAPN"])
+    ap.add_argument("--seals", nargs="*", default=None,
+                    help="seal names (the <seal> of <seal>_<p>bar.csv); default: every seal in the folder")
     ap.add_argument("--max-steps", type=int, default=20)
     a = ap.parse_args()
     folder = Path(a.folder)
     if not folder.is_dir():
         sys.exit(f"{folder}: not found")
+    by_seal = {}
+    for f in sorted(folder.glob("*bar.csv")):
+        m = ZILLEN_NAME.match(f.stem)
+        if m:
+            by_seal.setdefault(m.group(1), []).append(f)
+    seals = a.seals or sorted(by_seal)
+    missing = [s for s in seals if s not in by_seal]
+    if not seals or missing:
+        sys.exit(f"{folder}: no <seal>_<p>bar.csv files" + (f" for {missing}" if missing else ""))
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = {}
-    for seal in a.seals:
-        rec = import_zillen(sorted(folder.glob(f"{seal}_*bar.csv")))
+    for seal in seals:
+        rec = import_zillen(by_seal[seal])
         rep = diagnose(rec, out / seal, max_steps=a.max_steps, candidate_steps=8,
                        log=lambda s, seal=seal: print(f"[{seal}] {s}", flush=True))
         acc = [f for f in rep["findings"] if f["accepted"] and f["effect"] != "none"]

@@ -28,6 +28,8 @@ UNIT_CONVERSIONS = {
 }
 ZILLEN_PISTON_AREA = math.pi * 0.025**2 / 4
 ZILLEN_DROP = 15
+#: ``<seal>_<p>bar`` file stems: the seal and its nominal gauge pressure (3, 2.5 or 2p5 bar).
+ZILLEN_NAME = re.compile(r"^(.+)_(\d+(?:[.p]\d+)?)bar$")
 
 
 def _convert(path, values, unit, field):
@@ -39,12 +41,14 @@ def _convert(path, values, unit, field):
 
 def import_zillen(paths) -> Recording:
     """Import ``<seal>_<p>bar.csv`` files (whitespace-separated, no header: time ms, laser V,
-    pressure V, force V, position mm, chamber pressure bar gauge, rod force N)."""
+    pressure V, force V, position mm, chamber pressure bar gauge, rod force N). ``p`` is the
+    nominal gauge pressure in bar, whole or decimal (``2.5`` or ``2p5``; test id ``..._2p5bar``)."""
     tests = {}
     for path in map(Path, paths):
-        m = re.match(r"^(.+)_(\d+)bar$", path.stem)
+        m = ZILLEN_NAME.match(path.stem)
         if not m:
-            raise RecordingError(path, "file name must be <seal>_<p>bar.csv")
+            raise RecordingError(path, "file name must be <seal>_<p>bar.csv (p in bar gauge: 3, 2.5 or 2p5)")
+        p_bar = float(m.group(2).replace("p", "."))
         try:
             raw = np.loadtxt(path)
         except ValueError as e:
@@ -58,11 +62,11 @@ def import_zillen(paths) -> Recording:
         # then: friction opposes compression), so x (positive when the chamber expands) is
         # minus the laser position, centred on mid-stroke.
         x = -(x_mm - 0.5 * (x_mm.max() + x_mm.min())) * 1e-3
-        tid = f"zillen_{m.group(1).replace('-', '')}_{m.group(2)}bar"
+        tid = f"zillen_{re.sub(r'[^A-Za-z0-9]', '', m.group(1))}_{m.group(2).replace('.', 'p')}bar"
         attrs = {"kind": "driven_friction", "configuration": "cylinder_driven",
                  "signal": {"type": "samples"}, "sample_rate_hz": float(1.0 / np.median(np.diff(t))),
                  "piston_area_m2": ZILLEN_PISTON_AREA, "rod_area_m2": 0.0, "stroke_m": 0.06,
-                 "seal": m.group(1), "nominal_pressure_bar_gauge": float(m.group(2)), "source_file": path.name}
+                 "seal": m.group(1), "nominal_pressure_bar_gauge": p_bar, "source_file": path.name}
         data = {"t": t, "x": x, "p_A": raw[:, 5] * 1e5 + P_ATM, "F": raw[:, 6]}
         tests[tid] = Test(tid, attrs, data)
     return Recording(tests=tests, rig="Zillen et al. (2021) seal friction rig, 25 mm bore, externally driven",

@@ -48,6 +48,37 @@ def test_zillen_source_files_untouched(tmp_path):
     assert hashlib.sha256(f.read_bytes()).hexdigest() == h
 
 
+def test_zillen_import_reads_any_seal_and_decimal_pressures(tmp_path):
+    """File names beyond the published set: a seal name with a space, decimal pressures
+    written 2.5 or 2p5. The columns convert as for the published files (no real data needed)."""
+    n = 40
+    raw = np.zeros((n, 7))
+    raw[:, 0] = np.arange(n) * 10.0  # ms
+    raw[:, 4] = np.linspace(10.0, 30.0, n)  # laser position, mm
+    raw[:, 5] = 2.5  # bar gauge
+    raw[:, 6] = np.linspace(-5.0, 5.0, n)  # N
+    files = [tmp_path / "X ring_2p5bar.csv", tmp_path / "Quad_4.5bar.csv"]
+    for f in files:
+        np.savetxt(f, raw)
+    rec = import_zillen(files)
+    assert sorted(rec.tests) == ["zillen_Quad_4p5bar", "zillen_Xring_2p5bar"]
+    a = rec.tests["zillen_Xring_2p5bar"]
+    assert a.attrs["seal"] == "X ring" and a.attrs["nominal_pressure_bar_gauge"] == 2.5
+    assert rec.tests["zillen_Quad_4p5bar"].attrs["nominal_pressure_bar_gauge"] == 4.5
+    assert a.data["t"][0] == 0.0 and a.data["t"][1] == pytest.approx(0.01, abs=1e-12)
+    assert len(a.data["t"]) == n - 15
+    np.testing.assert_allclose(a.data["p_A"], 2.5e5 + P_ATM)
+    # x is minus the laser position, centred on the kept samples' mid-stroke.
+    kept = raw[15:, 4]
+    np.testing.assert_allclose(a.data["x"], -(kept - 0.5 * (kept.max() + kept.min())) * 1e-3, atol=1e-12)
+    assert a.data["x"][0] > 0 > a.data["x"][-1]
+    write_recording(rec, tmp_path / "out.h5")  # the ids are valid test ids
+    with pytest.raises(RecordingError, match="2bars"):
+        bad = tmp_path / "PK_2bars.csv"
+        np.savetxt(bad, raw)
+        import_zillen([bad])
+
+
 def test_labview_import_with_calibration(tmp_path):
     t = np.arange(0, 0.5, 1e-3)
     volts = np.column_stack([t, np.full_like(t, 6.0), np.full_like(t, 6.0), np.linspace(0.0, 5.0, len(t))])

@@ -121,6 +121,12 @@ def cmd_compare_flow(args):
     run_compare_cli(args)
 
 
+def _cycles_option(p):
+    p.add_argument("--cycles", type=int, default=1,
+                   help="of a test that captured several command cycles, use the first N (extended to whole "
+                        "cycles covering 5 s; kneeid.signals.first_cycles); 0: every cycle (default 1)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="kneeid", description=__doc__.splitlines()[0])
     p.add_argument("--cpu-devices", type=int, default=None,
@@ -186,6 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="do not start the friction from the quasi-static friction map (section 4.3.3)")
     f.add_argument("--no-sensor-offsets", action="store_true",
                    help="do not fit a constant offset per sensor (kneeid.effects.SensorOffsets)")
+    _cycles_option(f)
     f.set_defaults(func=cmd_fit)
     c = sub.add_parser("compare-flow", help="identify and compare orifice flow models on the vessel tests")
     c.add_argument("file")
@@ -195,6 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--max-steps", type=int, default=8, help="LM iterations per model")
     c.add_argument("--small-band", type=float, default=1.0, help="small opening: command within this many V of neutral")
     c.add_argument("--no-plots", action="store_true")
+    _cycles_option(c)
     c.set_defaults(func=cmd_compare_flow)
     d = sub.add_parser("diagnose", help="locate the nominal model's mismatch, name the missing physics, model it")
     d.add_argument("file")
@@ -212,6 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--drop-steps", type=int, default=8,
                    help="LM iterations re-fitting the nominal model from each candidate's fit with the candidate "
                         "removed (the null of its likelihood-ratio test)")
+    _cycles_option(d)
     d.add_argument("--no-plots", action="store_true")
     d.add_argument("--screen-steps", type=int, default=3,
                    help="LM iterations, magnitude held, screening each start of a candidate's fit from the nominal "

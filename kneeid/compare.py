@@ -309,9 +309,9 @@ def plot_comparison(cmp: FlowComparison, rec: Recording, out: Path) -> list[Path
 def run_compare_cli(args):
     """``kneeid compare-flow FILE --out DIR``."""
     from .flow import DISCHARGE_COEFFICIENTS, FLOW_FUNCTIONS
-    from .recording import read_recording
+    from .signals import read_cycles
 
-    rec = read_recording(args.file)
+    rec = read_cycles(args.file, getattr(args, "cycles", 1))
     for f in args.flow_functions:
         if f not in FLOW_FUNCTIONS:
             raise SystemExit(f"kneeid compare-flow: unknown flow function {f!r}; choose from {sorted(FLOW_FUNCTIONS)}")

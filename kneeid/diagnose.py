@@ -1576,6 +1576,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     conclusion = "+".join(conclusion_effects) if conclusion_effects else "none"
     report = {
         "format": "kneeid-diagnosis", "format_version": 1, "recording": rec.path,
+        # Extension: the tests cut to their first command cycles (kneeid.signals.first_cycles).
+        "cycles_used": {t: x.attrs["cycles_used"] for t, x in rec.tests.items() if "cycles_used" in x.attrs},
         "baseline": {"model": "thesis (extended flow function, constant Cd, Stribeck friction) + sensor offsets",
                      "metrics": m_nom, "summary": _summary(m_nom)},
         "mismatch": mismatch,
@@ -1838,9 +1840,9 @@ def _plots(out, rec, sims_nom, sims_after, mismatch, ranking, conclusion, held):
 
 
 def run_diagnose_cli(args):
-    from .recording import read_recording
+    from .signals import read_cycles
 
-    rec = read_recording(args.file)
+    rec = read_cycles(args.file, getattr(args, "cycles", 1))
     out = Path(args.out)
     if (out / "report.json").exists() and not getattr(args, "force", False):
         raise SystemExit(f"kneeid diagnose: {out / 'report.json'} exists (use --force to replace it)")

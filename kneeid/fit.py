@@ -26,6 +26,7 @@ from .batch import inputs_from_test, map_tests, measured, over_devices, stack
 from .circuit import SIGNALS, Circuit, SolverSettings, TestInputs, simulate_sensitivities
 from .gas import P_ATM, P_CR
 from .recording import Recording
+from .signals import noise_level
 from .valve import PATHS
 
 GROUPS = ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "valve.cd", "valve.u_neutral", "valve.cracking_pressure",
@@ -283,12 +284,6 @@ class Parametrisation:
             else:
                 out += [f"{lf.name}[{k}]" for k in np.flatnonzero(lf.mask)]
         return out
-
-
-def noise_level(y: np.ndarray) -> float:
-    """Robust estimate of white measurement noise: MAD of second differences / sqrt(6)."""
-    d2 = np.diff(np.asarray(y, dtype=float), 2)
-    return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0))
 
 
 @dataclasses.dataclass
@@ -1379,6 +1374,8 @@ def fit_json(rec: Recording, circuit: Circuit, result_stages: list, metrics_: di
     iterations = sum(s["iterations"] for s in result_stages)
     return {
         "format": "kneeid-fit", "format_version": 1, "recording": rec.path,
+        # Extension: the tests cut to their first command cycles (kneeid.signals.first_cycles).
+        "cycles_used": {t: x.attrs["cycles_used"] for t, x in rec.tests.items() if "cycles_used" in x.attrs},
         "model": {"flow_function": v.flow.name, "discharge_coefficient": v.cd.name, "friction": fr.name, "extras": []},
         "parameters": {
             "valve": {"Cd": float(v.cd.value) if hasattr(v.cd, "value") else None,
@@ -1475,9 +1472,9 @@ def run_fit_cli(args):
     test at once), fit.json, per-test plots, checkpoints that an interrupted fit resumes."""
     from .circuit import thesis_circuit
     from .plots import plot_test
-    from .recording import read_recording
+    from .signals import read_cycles
 
-    rec = read_recording(args.file)
+    rec = read_cycles(args.file, getattr(args, "cycles", 1))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     train, held = default_split(rec)

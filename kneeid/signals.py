@@ -2,7 +2,15 @@
 smoothing, derivatives, charge/discharge phases and mid-stroke constant-velocity windows.
 Plain NumPy: these prepare data, they are not differentiated through."""
 
+import dataclasses
+
 import numpy as np
+
+
+def noise_level(y: np.ndarray) -> float:
+    """Robust estimate of white measurement noise: MAD of second differences / sqrt(6)."""
+    d2 = np.diff(np.asarray(y, dtype=float), 2)
+    return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0))
 
 
 def moving_average(y: np.ndarray, window: int) -> np.ndarray:
@@ -30,6 +38,65 @@ def cyclic_average(t: np.ndarray, y: np.ndarray, period: float, skip: int = 0) -
         raise ValueError(f"record of {len(y)} samples holds no whole cycle of {n} samples")
     block = np.asarray(y)[skip * n:(skip + cycles) * n].reshape(cycles, n)
     return t[:n] - t[0], block.mean(axis=0), cycles
+
+
+def first_cycles(rec, cycles: int = 1, min_seconds: float = 5.0):
+    """A recording cut to the first ``cycles`` command cycles of each test that captured
+    several (its ``cycles`` attribute above one and a ``signal`` with a ``frequency``),
+    extended to the whole cycles covering at least ``min_seconds``.
+
+    The reference rig captures 11 cycles of each friction and orifice test (appendix H); the
+    identification's cost grows with the simulated time, and the cycles after the first add
+    precision, not information another cycle lacks (the thesis averages them). Cutting keeps
+    the raw samples, so the noise and its estimate are the recording's (a cyclic average of
+    our own rig's cycles departs from each cycle by 2-11 noise levels: supply ripple out of
+    step with the command, stick-slip positions that differ from cycle to cycle). A cut test's
+    attributes add ``cycles_used``; ``cycles`` stays the number captured.
+
+    Returns ``(recording, notes)``: a new :class:`kneeid.recording.Recording` (the input is
+    not modified) and, per cut test, what was kept.
+    """
+    if cycles < 1:
+        raise ValueError(f"cycles must be at least 1, got {cycles}")
+    tests, notes = {}, {}
+    for tid, test in rec.tests.items():
+        a, d = test.attrs, test.data
+        captured = int(a.get("cycles", 1) or 1)
+        freq = (a.get("signal") or {}).get("frequency")
+        keep = max(cycles, int(np.ceil(min_seconds * float(freq) - 1e-9))) if freq else captured
+        if captured <= 1 or keep >= captured:
+            tests[tid] = test
+            continue
+        t = np.asarray(d["t"], dtype=float)
+        # The samples of the first ``keep`` periods from the first sample (half a sample's
+        # slack, so a block-averaged record's last sample of the period is kept).
+        n = int(np.searchsorted(t, t[0] + keep / float(freq) - 0.5 * float(np.median(np.diff(t)))))
+        if n >= len(t):
+            tests[tid] = test
+            continue
+        data = {k: np.asarray(v)[:n] for k, v in d.items()}
+        tests[tid] = dataclasses.replace(test, attrs={**a, "cycles_used": keep}, data=data)
+        notes[tid] = f"first {keep} of {captured} cycles ({n} of {len(t)} samples)"
+    prov = rec.provenance
+    if notes:
+        prov += (f"; {len(notes)} tests cut to their first cycles by kneeid.signals.first_cycles "
+                 f"(cycles {cycles}, min_seconds {min_seconds})")
+    return dataclasses.replace(rec, tests=tests, provenance=prov), notes
+
+
+def read_cycles(path, cycles: int = 1, log=print):
+    """:func:`kneeid.recording.read_recording` then :func:`first_cycles` (``cycles`` 0: every
+    cycle), saying what was cut: the command-line tools' way in."""
+    from .recording import read_recording
+
+    rec = read_recording(path)
+    if not cycles:
+        return rec
+    rec, notes = first_cycles(rec, cycles)
+    if notes:
+        log(f"{path}: {len(notes)} multi-cycle tests cut to their first cycles (--cycles {cycles}; 0 keeps every "
+            f"cycle), e.g. {next(iter(notes))}: {next(iter(notes.values()))}")
+    return rec
 
 
 def derivative(t: np.ndarray, y: np.ndarray, smooth: int = 1) -> np.ndarray:

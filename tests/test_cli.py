@@ -103,3 +103,17 @@ def test_killed_fit_resumes_to_the_same_result(tmp_path):
     assert a["metrics"] == b["metrics"]
     assert (b["optimizer"]["window_s"], b["optimizer"]["joint_window_s"]) == (1.0, 5.0)
     assert hashlib.sha256(rec.read_bytes()).hexdigest() == digest
+
+
+def test_fit_uses_the_first_cycle_of_a_multi_cycle_recording(tmp_path):
+    """A recording of 3 command cycles per test (the reference rig captures 11): ``kneeid fit``
+    fits the first cycle by default, says so, and lists the cut tests in fit.json."""
+    rec = tmp_path / "rec.h5"
+    assert main(["generate", "--out", str(rec), "--protocols", "orifice_A_charge_6p6", "--cycles", "3",
+                 "--seed", "5", "--sample-rate", "200"]) == 0
+    p = run("fit", str(rec), "--out", str(tmp_path / "fit"), "--train", "orifice", "--max-steps", "1", "--no-plots")
+    assert p.returncode == 0, p.stderr
+    assert "1 multi-cycle tests cut to their first cycles" in p.stdout
+    assert "first 1 of 3 cycles (1000 of 3000 samples)" in p.stdout
+    fj = json.loads((tmp_path / "fit" / "fit.json").read_text())
+    assert fj["cycles_used"] == {"orifice_A_charge_6p6": 1}

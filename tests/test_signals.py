@@ -43,3 +43,43 @@ def test_decimate_block_averages():
     tt, d = decimate(t, {"y": t * 2}, 5)
     np.testing.assert_allclose(tt, [2.0, 7.0])
     np.testing.assert_allclose(d["y"], [4.0, 14.0])
+
+
+def _periodic_test(tid, signal, cycles, fs, seconds):
+    from kneeid.recording import Test
+
+    t = 0.5 / fs + np.arange(int(round(seconds * fs))) / fs  # block-centre times, as decimated records
+    u = np.where(np.mod(t * signal["frequency"], 1.0) < 0.5, 8.0, 2.0)
+    return Test(tid, {"kind": "orifice_charge", "configuration": "vessel", "channel": "A", "signal": signal,
+                      "sample_rate_hz": fs, "control_rate_hz": 100.0, "cycles": cycles,
+                      "vessel_volume_m3": 4.0e-4},
+                {"t": t, "u": u, "p_supply": np.full(len(t), 7e5), "p_vessel": 1e5 + 1e3 * u})
+
+
+def test_first_cycles_cuts_multi_cycle_tests_to_whole_cycles_covering_5_s(tmp_path):
+    from kneeid.recording import Recording, write_recording
+    from kneeid.signals import first_cycles, read_cycles
+
+    slow = _periodic_test("slow", {"type": "square", "frequency": 0.2}, 11, 200.0, 55.0)
+    fast = _periodic_test("fast", {"type": "sine", "frequency": 2.0}, 11, 1000.0, 5.5)
+    one = _periodic_test("one", {"type": "square", "frequency": 0.2}, 1, 200.0, 5.0)
+    rec = Recording({"slow": slow, "fast": fast, "one": one}, provenance="synthetic: test")
+    cut, notes = first_cycles(rec)
+    assert sorted(notes) == ["fast", "slow"]
+    # 0.2 Hz: one cycle is 5 s, 1000 samples at 200 Hz; 2 Hz: ten cycles cover 5 s.
+    assert len(cut.tests["slow"]) == 1000 and cut.tests["slow"].attrs["cycles_used"] == 1
+    assert len(cut.tests["fast"]) == 5000 and cut.tests["fast"].attrs["cycles_used"] == 10
+    assert cut.tests["one"] is one
+    np.testing.assert_array_equal(cut.tests["slow"].data["p_vessel"], slow.data["p_vessel"][:1000])
+    assert len(slow) == 11000 and "cycles_used" not in slow.attrs  # the input is not modified
+    assert cut.tests["slow"].attrs["cycles"] == 11
+    assert "first_cycles" in cut.provenance and "first_cycles" not in rec.provenance
+    two, _ = first_cycles(rec, cycles=3)
+    assert len(two.tests["slow"]) == 3000
+    with pytest.raises(ValueError, match="at least 1"):
+        first_cycles(rec, cycles=0)
+    path = write_recording(rec, tmp_path / "rec.h5")
+    lines = []
+    assert len(read_cycles(path, 1, log=lines.append).tests["slow"]) == 1000
+    assert len(lines) == 1 and "2 multi-cycle tests" in lines[0]
+    assert len(read_cycles(path, 0, log=lines.append).tests["slow"]) == 11000 and len(lines) == 1

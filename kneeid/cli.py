@@ -121,8 +121,15 @@ def cmd_compare_flow(args):
     run_compare_cli(args)
 
 
+def _cycles(v: str) -> int:
+    n = int(v)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 (every cycle) or more, got {n}")
+    return n
+
+
 def _cycles_option(p):
-    p.add_argument("--cycles", type=int, default=1,
+    p.add_argument("--cycles", type=_cycles, default=1,
                    help="of a test that captured several command cycles, use the first N (extended to whole "
                         "cycles covering 5 s; kneeid.signals.first_cycles); 0: every cycle (default 1)")
 

@@ -21,7 +21,7 @@ from .classic import (choked_slope_area, exponential_discharge_area, fit_stribec
                       initial_friction_from_map)
 from .compare import FlowComparison, compare_flow
 from .rig import VirtualRig
-from .signals import first_cycles
+from .signals import cycles_used, first_cycles
 from .valve import PATHS, U_GRID, OrificeTable, Valve, geometric_valve, thesis_valve
 
 __version__ = "0.1.0"

@@ -227,6 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--drop-steps", type=int, default=8,
                    help="LM iterations re-fitting the nominal model from each candidate's fit with the candidate "
                         "removed (the null of its likelihood-ratio test)")
+    d.add_argument("--pair-steps", type=int, default=40,
+                   help="most LM iterations of a pair's fit (the test of a second effect); it stops once converged")
     _cycles_option(d)
     d.add_argument("--no-plots", action="store_true")
     d.add_argument("--screen-steps", type=int, default=3,

@@ -59,7 +59,7 @@ from .effects import LIBRARY, SensorOffsets, make_effect
 from .fit import (FIT_SETTINGS, HUBER, Parametrisation, SparseLM, _sigmas, _write_json, chunk_windows,
                   estimate_initial_states, make_windows, metrics, noise_level, simulate_tests)
 from .recording import Recording
-from .signals import moving_average
+from .signals import cycles_used, moving_average
 
 #: Nominal parameters re-estimated in every fit of the diagnosis (the thesis's identified
 #: quantities; u_neutral is held: freeing it is the valve_null_offset candidate).
@@ -682,6 +682,47 @@ def null_refit(tr: _Fitter, cp: _Problem, combo, theta, states, steps: int, log=
     return th0, st0
 
 
+def _pair_fit(tr: _Fitter, cp: _Problem, combo: tuple, theta, states, steps: int, drop_steps: int, over,
+              log=print) -> list:
+    """A pair's fit from (``theta``, ``states``) and its two nulls: [(theta, states) of the
+    pair, the nominal model re-fitted from it, ``combo[0]`` alone re-fitted from it]
+    (:func:`null_refit`, ``drop_steps`` iterations each).
+
+    The pair runs until the LM iterations converge, at most ``steps``: its second effect is
+    tested against the first alone re-fitted from the pair's fit, and with a fixed budget of
+    iterations that null wins on the iterations it adds whenever the pair had not converged
+    (measured on a rig with a 12 mV null offset and a 5 ms p_B delay, 6 pair iterations:
+    pair 38 085.1, the delay alone re-fitted from it 37 307.9). Where a null still ends below
+    the pair (on the windows ``over``), the pair's basin is a worse one than the null's, and
+    the pair is fitted again from that null's point, the effects it dropped at their null or
+    at their fitted values, whichever start fits better (from the null itself the re-fit ends
+    at or below it: the pair nests it); the better of the two pair fits is kept."""
+    th, st, _, it, conv = tr.run(theta, states, combo, steps, lambda s: log("    " + s))
+    log(f"    {'+'.join(combo)}: {it} iterations, " + ("converged" if conv else "not converged"))
+    nulls = [null_refit(tr, cp, combo, th, st, drop_steps, lambda s: log("    drop: " + s)),
+             null_refit(tr, cp, combo[1:], th, st, drop_steps, lambda s: log(f"    {combo[0]} alone: " + s),
+                        keep=combo[:1])]
+    L = tr.loss(th, st, combo, over=over)
+    L_nulls = [tr.loss(*nulls[0], (), over=over), tr.loss(*nulls[1], combo[:1], over=over)]
+    j = int(np.argmin(np.where(np.isfinite(L_nulls), L_nulls, np.inf)))
+    if np.isfinite(L_nulls[j]) and L_nulls[j] < L:
+        kept = () if j == 0 else combo[:1]
+        th_s = np.array(nulls[j][0], float, copy=True)
+        for n in combo:
+            if n not in kept:
+                th_s[cp.effect_slices[n]] = np.asarray(th)[cp.effect_slices[n]]
+        if not tr.loss(th_s, nulls[j][1], combo, over=over) < L_nulls[j]:  # inf or nan too
+            th_s = np.asarray(nulls[j][0], float)
+        th_p, st_p, _, it, conv = tr.run(th_s, nulls[j][1], combo, steps, lambda s: log("    again: " + s))
+        L_p = tr.loss(th_p, st_p, combo, over=over)
+        log(f"    {'+'.join(combo)}: a null re-fitted from the fit ended lower ({L_nulls[j]:.1f} against {L:.1f}); "
+            f"the pair fitted again from its point: {L_p:.1f} ({it} iterations, "
+            + ("converged)" if conv else "not converged)"))
+        if np.isfinite(L_p) and L_p < L:
+            th, st = th_p, st_p
+    return [(th, st)] + nulls
+
+
 def _pair_starts(combo, fits: dict, cp: _Problem, theta_null: np.ndarray) -> list:
     """Starts (theta, window states) of a combination's fit from its members' single fits
     (``fits[(name,)]`` with "theta", "states" and "problem"): for each member, its own fit
@@ -1027,7 +1068,7 @@ def cold_start(tr: _Fitter, cp: _Problem, name: str, theta_starts, starts, scree
 def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: int = 3, rivals: int = 1,
              alpha: float = 1e-3,
              max_steps: int = 20, candidate_steps: int = 8, profile_steps: int = 8, drop_steps: int = 8,
-             screen_steps: int = 3, cold: bool = True, window: float = 1.0, log=print,
+             pair_steps: int = 40, screen_steps: int = 3, cold: bool = True, window: float = 1.0, log=print,
              plots: bool = True, start: Circuit | None = None) -> dict:
     """Run the whole diagnosis on a recording; returns the report (and writes it, with
     figures and ``report.md``, to ``out`` when given). ``candidates``: effect names to
@@ -1039,7 +1080,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     (:func:`further_candidates`). ``cold``: each candidate is also fitted from the nominal
     fit's start and from the prior values it was made from (:func:`cold_start`,
     ``screen_steps`` held iterations per start, then ``max_steps``), and the better fit of the
-    warm and the cold one kept."""
+    warm and the cold one kept. ``pair_steps``: most LM iterations of a pair's fit, which
+    runs until converged (the test of its second effect compares two fits of many more
+    nuisance parameters than effect parameters; see :func:`_pair_fit`)."""
     t_start = time.time()
     out = Path(out) if out is not None else None
     if out is not None:
@@ -1219,18 +1262,15 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                     losses += [pt["loss"] for pt in profile]
                 k_best = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
                 th0, st0 = starts[k_best]
-            th, st, _, _, _ = tr.run(th0, st0, tuple(combo), candidate_steps, lambda s: log("    " + s))
-            # The null model re-fitted from the candidate's fit (see below), and the first
+            # The pair, the null model re-fitted from its fit (see below), and the first
             # effect alone re-fitted from it (the second's null for its test, second_effect).
-            return [(th, st), null_refit(tr, cp, combo, th, st, drop_steps, lambda s: log("    drop: " + s)),
-                    null_refit(tr, cp, combo[1:], th, st, drop_steps, lambda s: log(f"    {combo[0]} alone: " + s),
-                               keep=combo[:1])]
+            return _pair_fit(tr, cp, tuple(combo), th0, st0, pair_steps, drop_steps, ref, log)
 
         kept = out / "fits" / ("+".join(combo) + ".npz") if out is not None else None
         key = np.concatenate([th_c, [candidate_steps, profile_steps, drop_steps, PROFILE_FACTORS[-1]]]
                              + ([[max_steps, screen_steps, float(cold), len(theta_starts)]] if len(combo) == 1 else [])
                              + ([fits[(m,)]["theta"] if (m,) in fits else np.asarray(estimates[m], float)
-                                 for m in combo] + [[2.0]] if len(combo) > 1 else []))  # 2: with the first alone
+                                 for m in combo] + [[3.0, pair_steps]] if len(combo) > 1 else []))  # 3: _pair_fit
         [(th, st), (th_null, st_null), *more_nulls] = _cached(kept, key, fit, log)
         if not profile and kept is not None and kept.with_suffix(".profile.json").exists():
             doc = json.loads(kept.with_suffix(".profile.json").read_text())
@@ -1577,7 +1617,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     report = {
         "format": "kneeid-diagnosis", "format_version": 1, "recording": rec.path,
         # Extension: the tests cut to their first command cycles (kneeid.signals.first_cycles).
-        "cycles_used": {t: x.attrs["cycles_used"] for t, x in rec.tests.items() if "cycles_used" in x.attrs},
+        "cycles_used": cycles_used(rec),
         "baseline": {"model": "thesis (extended flow function, constant Cd, Stribeck friction) + sensor offsets",
                      "metrics": m_nom, "summary": _summary(m_nom)},
         "mismatch": mismatch,
@@ -1849,7 +1889,7 @@ def run_diagnose_cli(args):
     log = lambda s: print(s, flush=True)
     diagnose(rec, out, candidates=args.candidates, top=args.top, rivals=args.rivals, alpha=args.alpha, max_steps=args.max_steps,
              candidate_steps=args.candidate_steps, profile_steps=args.profile_steps,
-             drop_steps=args.drop_steps, screen_steps=args.screen_steps, cold=not args.no_cold, log=log,
+             drop_steps=args.drop_steps, pair_steps=args.pair_steps, screen_steps=args.screen_steps, cold=not args.no_cold, log=log,
              plots=not args.no_plots)
 
 

@@ -26,7 +26,7 @@ from .batch import inputs_from_test, map_tests, measured, over_devices, stack
 from .circuit import SIGNALS, Circuit, SolverSettings, TestInputs, simulate_sensitivities
 from .gas import P_ATM, P_CR
 from .recording import Recording
-from .signals import noise_level
+from .signals import cycles_used, noise_level
 from .valve import PATHS
 
 GROUPS = ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "valve.cd", "valve.u_neutral", "valve.cracking_pressure",
@@ -1375,7 +1375,7 @@ def fit_json(rec: Recording, circuit: Circuit, result_stages: list, metrics_: di
     return {
         "format": "kneeid-fit", "format_version": 1, "recording": rec.path,
         # Extension: the tests cut to their first command cycles (kneeid.signals.first_cycles).
-        "cycles_used": {t: x.attrs["cycles_used"] for t, x in rec.tests.items() if "cycles_used" in x.attrs},
+        "cycles_used": cycles_used(rec),
         "model": {"flow_function": v.flow.name, "discharge_coefficient": v.cd.name, "friction": fr.name, "extras": []},
         "parameters": {
             "valve": {"Cd": float(v.cd.value) if hasattr(v.cd, "value") else None,

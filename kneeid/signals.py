@@ -84,6 +84,12 @@ def first_cycles(rec, cycles: int = 1, min_seconds: float = 5.0):
     return dataclasses.replace(rec, tests=tests, provenance=prov), notes
 
 
+def cycles_used(rec) -> dict:
+    """The tests :func:`first_cycles` cut and how many cycles each kept (test id -> count):
+    what fit.json and report.json record as ``cycles_used``; empty when nothing was cut."""
+    return {t: x.attrs["cycles_used"] for t, x in rec.tests.items() if "cycles_used" in x.attrs}
+
+
 def read_cycles(path, cycles: int = 1, log=print):
     """:func:`kneeid.recording.read_recording` then :func:`first_cycles` (``cycles`` 0: every
     cycle), saying what was cut: the command-line tools' way in."""

@@ -626,7 +626,8 @@ def test_the_first_effect_refitted_from_a_pairs_fit_keeps_it_and_hands_the_secon
     nuisance and the first, and the first is trained in the re-fit, which fits at least about
     as well as the pair's point: the second effect's test is then made against that fit, not
     against the first's own (second_effect). Measured: the point 6 076, the second dropped
-    with nothing re-fitted 20 943, the first re-fitted (3 iterations) 1 103."""
+    with nothing re-fitted 20 943, the first re-fitted (3 iterations) 1 103. Then the pair's
+    own fit from the point (:func:`kneeid.diagnose._pair_fit`)."""
     import equinox as eqx
 
     from kneeid import thesis_circuit
@@ -661,6 +662,20 @@ def test_the_first_effect_refitted_from_a_pairs_fit_keeps_it_and_hands_the_secon
     L1 = tr.loss(th1, st1, (first,))
     assert L_naive > 1.5 * L
     assert L1 < 1.05 * L
+    # _pair_fit: one pair iteration from the point ends far above the nominal model re-fitted
+    # from it (measured 5 123 against 1 186), so the pair is fitted again from that null's
+    # point, and what it returns fits at least about as well as the lower null.
+    from kneeid.diagnose import _pair_fit
+
+    lines = []
+    (thp, stp), (th0, st0), (tha, sta) = _pair_fit(tr, prob, pair, th, {}, 1, 3, None, lines.append)
+    plain, st_plain, *_ = tr.run(th, {}, pair, 1, lambda s: None)
+    L_plain, L_p = tr.loss(plain, st_plain, pair), tr.loss(thp, stp, pair)
+    L_nulls = min(tr.loss(th0, st0, ()), tr.loss(tha, sta, (first,)))
+    assert L_nulls < 0.5 * L_plain
+    assert any("ended lower" in m for m in lines)
+    assert L_p < 1.01 * L_nulls
+    assert np.allclose(tha[i2], _theta_at(prob, {})[i2], rtol=0.0, atol=1e-8)
 
 
 def test_heldout_prediction_refits_what_the_fitted_tests_leave_undetermined():

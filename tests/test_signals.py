@@ -58,7 +58,7 @@ def _periodic_test(tid, signal, cycles, fs, seconds):
 
 def test_first_cycles_cuts_multi_cycle_tests_to_whole_cycles_covering_5_s(tmp_path):
     from kneeid.recording import Recording, write_recording
-    from kneeid.signals import first_cycles, read_cycles
+    from kneeid.signals import cycles_used, first_cycles, read_cycles
 
     slow = _periodic_test("slow", {"type": "square", "frequency": 0.2}, 11, 200.0, 55.0)
     fast = _periodic_test("fast", {"type": "sine", "frequency": 2.0}, 11, 1000.0, 5.5)
@@ -70,6 +70,7 @@ def test_first_cycles_cuts_multi_cycle_tests_to_whole_cycles_covering_5_s(tmp_pa
     assert len(cut.tests["slow"]) == 1000 and cut.tests["slow"].attrs["cycles_used"] == 1
     assert len(cut.tests["fast"]) == 5000 and cut.tests["fast"].attrs["cycles_used"] == 10
     assert cut.tests["one"] is one
+    assert cycles_used(cut) == {"slow": 1, "fast": 10} and cycles_used(rec) == {}
     np.testing.assert_array_equal(cut.tests["slow"].data["p_vessel"], slow.data["p_vessel"][:1000])
     assert len(slow) == 11000 and "cycles_used" not in slow.attrs  # the input is not modified
     assert cut.tests["slow"].attrs["cycles"] == 11

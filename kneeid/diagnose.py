@@ -983,7 +983,9 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     stopped at 0.6). A ray that still falls walks on to x 64: the estimate linearises at the
     null and can fall far short (measured on a -12 mV null offset: the estimate -0.85 mV, x 1,
     2, 4 losses 36 392, 36 110, 35 548, still falling where a cap at x 4 stopped it, the fit
-    -11.2 mV). Losses are over the windows ``over``."""
+    -11.2 mV). Where the least point has a walked point to either side on its ray, one more is
+    taken at the vertex of the parabola through the three (the doubling factors leave the
+    profile's minimum anywhere between them). Losses are over the windows ``over``."""
     cls = LIBRARY[name]
     idx = cp.effect_slices[name]
     lo, hi = cp.param.bounds()
@@ -1001,10 +1003,12 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     rays = [("probe", _theta_at(cp, {name: cls.probe})[idx] - th_null[idx], PROFILE_FACTORS),
             ("score estimate", np.clip(np.asarray(estimate, float), lo[idx], hi[idx]) - th_null[idx],
              PROFILE_FACTORS)]
+    walked = []  # (ray, direction, [(factor, point)], the null at factor 0)
     for ray, direction, factors in rays:
         if not np.any(direction):
             continue
         prev, planned = profile[0], None
+        walked.append((ray, direction, [(0.0, profile[0])]))
         for f in factors:
             th = np.asarray(prev["theta"]).copy()
             th[idx] = th_null[idx] + f * direction
@@ -1016,9 +1020,37 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
             if steps > 0:
                 th, st, _, _, _ = tr.run(th, st, free, steps, lambda s: None, hold=idx)
             profile.append(point(f"{ray} x {f:g}", th, st))
+            walked[-1][2].append((f, profile[-1]))
             if not np.isfinite(profile[-1]["loss"]) or (f != factors[0] and profile[-1]["loss"] > prev["loss"]):
                 break
             prev = profile[-1]
+    # The factors double, so the least point can sit far from the profile's minimum (measured
+    # on a rig with a +12 mV null offset and a 5 ms p_B delay, from the delay's fit: probe ray
+    # 0, 20, 40 mV, losses 38 171, 31 390, 133 795; the pair fitted from 20 mV stopped at 19.6
+    # mV, 19 381, while held at 12 mV and released it reached 14 602.0 at 11.99 mV). Where the
+    # least point has a point on its ray to either side, one more point is taken at the vertex
+    # of the parabola through the three (a parabolic step of a line search, on the profile).
+    finite = [(r, d, pts, k) for r, d, pts in walked for k in range(1, len(pts) - 1)
+              if all(np.isfinite(pts[j][1]["loss"]) for j in (k - 1, k, k + 1))]
+    best = min(profile, key=lambda p: p["loss"] if np.isfinite(p["loss"]) else np.inf)
+    for ray, direction, pts, k in finite:
+        if pts[k][1] is not best:
+            continue
+        (f0, p0), (f1, p1), (f2, p2) = pts[k - 1:k + 2]
+        den = (f1 - f0) * (p1["loss"] - p2["loss"]) - (f1 - f2) * (p1["loss"] - p0["loss"])
+        if not den:
+            break
+        fv = f1 - 0.5 * ((f1 - f0) ** 2 * (p1["loss"] - p2["loss"]) - (f1 - f2) ** 2 * (p1["loss"] - p0["loss"])) / den
+        if not (f0 < fv < f2) or abs(fv - f1) < 0.05 * (f2 - f0):
+            break
+        th = np.asarray(p1["theta"]).copy()
+        th[idx] = th_null[idx] + fv * direction
+        th = np.clip(th, lo, hi)
+        st = p1["states"]
+        if steps > 0:
+            th, st, _, _, _ = tr.run(th, st, free, steps, lambda s: None, hold=idx)
+        profile.append(point(f"parabola {ray} x {fv:.3g}", th, st))
+        break
     return profile
 
 
@@ -1251,13 +1283,21 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 # part of the other). A member never fitted alone (one scored given the
                 # other, :func:`score_candidates` at the other's fit) starts along the profile
                 # of its magnitude from the other's fit.
+                # The second also starts along the profile of its magnitude from the first's
+                # fit where it was fitted alone too: alone it may have fitted something else
+                # (measured on a rig with a +12 mV null offset and a 5 ms p_B delay: the
+                # offset alone 6.2 mV; from the delay's fit with the offset at null the pair
+                # stayed at 0.002 mV, loss 37 226.6, while the offset held at 12 mV and
+                # released reached 14 602.0 at 11.99 mV).
                 lone = [m for m in combo if (m,) not in fits]
                 starts = _pair_starts(combo, fits, cp, _theta_at(cp, {})) if not lone else []
                 losses = [tr.loss(th_s, st_s, tuple(combo), over=ref) for th_s, st_s in starts]
-                for m in lone:
+                walk = lone or ([combo[1]] if (combo[0],) in fits else [])
+                for m in walk:
                     src = fits[(next(o for o in combo if o != m),)]
                     base = _transfer(src["theta"], src["problem"].names, cp.names, _theta_at(cp, {}))
-                    profile = profile_start(tr, cp, m, src["states"], estimates[m], ref, profile_steps, log, base=base)
+                    est = estimates[m] if m in estimates else by_name[m]["estimate"]
+                    profile = profile_start(tr, cp, m, src["states"], est, ref, profile_steps, log, base=base)
                     starts += [(pt["theta"], pt["states"]) for pt in profile]
                     losses += [pt["loss"] for pt in profile]
                 k_best = int(np.argmin(np.where(np.isfinite(losses), losses, np.inf)))
@@ -1267,10 +1307,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             return _pair_fit(tr, cp, tuple(combo), th0, st0, pair_steps, drop_steps, ref, log)
 
         kept = out / "fits" / ("+".join(combo) + ".npz") if out is not None else None
-        key = np.concatenate([th_c, [candidate_steps, profile_steps, drop_steps, PROFILE_FACTORS[-1]]]
+        key = np.concatenate([th_c, [candidate_steps, profile_steps, drop_steps, PROFILE_FACTORS[-1], 2.0]]  # 2: parabola
                              + ([[max_steps, screen_steps, float(cold), len(theta_starts)]] if len(combo) == 1 else [])
                              + ([fits[(m,)]["theta"] if (m,) in fits else np.asarray(estimates[m], float)
-                                 for m in combo] + [[3.0, pair_steps]] if len(combo) > 1 else []))  # 3: _pair_fit
+                                 for m in combo] + [[4.0, pair_steps]] if len(combo) > 1 else []))  # 4: the second's profile walked
         [(th, st), (th_null, st_null), *more_nulls] = _cached(kept, key, fit, log)
         if not profile and kept is not None and kept.with_suffix(".profile.json").exists():
             doc = json.loads(kept.with_suffix(".profile.json").read_text())
@@ -1798,6 +1838,13 @@ def _fmt_parameter(name: str, value, uncertainty: dict) -> str:
 
 def report_markdown(rep: dict) -> str:
     lines = [f"# Diagnosis of {rep['recording']}", "", f"**Conclusion: {rep['conclusion']}**", ""]
+    # A concluded pair's magnitudes are those of its joint fit; the table below gives each
+    # effect's fit alone where it had one.
+    joint = next((f["given"] for f in rep["findings"] if f.get("given", {}).get("test", {}).get("accepted")
+                  and "+".join(f["given"]["effects"]) == rep["conclusion"]), None)
+    if joint is not None:
+        lines += ["Fitted together: " + ", ".join(_fmt_parameter(k, v, {}) for e in joint["effects"]
+                                                  for k, v in joint["parameters"][e].items()), ""]
     lines += ["## Baseline (nominal fit)", "", "| signal | median MAE |", "|---|---|"]
     for k, v in rep["baseline"]["summary"].items():
         lines.append(f"| {k} | {v['mae']:.4g} {SIGNAL_UNITS.get(k, '')} |")

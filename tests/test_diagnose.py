@@ -299,7 +299,9 @@ def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_ris
     falls (measured: null 2.8e5, probe x 1 1.2e5, x 2 1.2e5 (stop); estimate x 1 3.6e5,
     x 2 3.0e5, x 4 3.4e5 (stop)); a right-signed estimate of 2 mV, far short, walks on past
     x 4 while its loss falls (measured: 2.6e5, 2.4e5, 2.0e5, 1.3e5, x 16 5.0e4, x 32 6.4e5
-    (stop))."""
+    (stop)). The least point bracketed on its ray, one more point at the parabola's vertex
+    lands near the truth (measured: probe x 1.48, 0.0296 V, 6.2e3; estimate x 14.5, 0.0290 V,
+    8.3e3)."""
     from kneeid import thesis_circuit
     from kneeid.diagnose import _Fitter, _problem, _theta_at, profile_start
     from kneeid.fit import _sigmas
@@ -336,6 +338,11 @@ def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_ris
     assert min(by[lab]["loss"] for lab in est) > by["null"]["loss"]
     best = min(prof, key=lambda p: p["loss"])
     assert 0.015 <= best["parameters"]["offset_V"] <= 0.045
+    # The parabolic step between null, x 1 and x 2 of the probe's ray.
+    walked = min((p for p in prof if not p["start"].startswith("parabola")), key=lambda p: p["loss"])
+    assert prof[-1]["start"].startswith("parabola probe x ") and best is prof[-1]
+    assert prof[-1]["parameters"]["offset_V"] == pytest.approx(0.03, abs=0.003)
+    assert prof[-1]["loss"] < 0.2 * walked["loss"]
     # A right-signed estimate far short of the offset walks on past x 4 while its loss falls.
     short = _theta_at(prob, {name: {"offset_V": 0.002}})[prob.effect_slices[name]]
     prof = profile_start(tr, prob, name, st_c, short, None, 2, log=lambda s: None)
@@ -344,6 +351,9 @@ def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_ris
     assert all(b["loss"] < a["loss"] for a, b in zip(est[:4], est[1:4]))
     best = min(est, key=lambda p: p["loss"])
     assert 0.015 <= best["parameters"]["offset_V"] <= 0.045
+    assert prof[-1]["start"].startswith("parabola score estimate x ")
+    assert prof[-1]["parameters"]["offset_V"] == pytest.approx(0.03, abs=0.003)
+    assert prof[-1]["loss"] < 0.5 * best["loss"]
 
 
 def test_cold_start_screens_each_start_held_and_releases_the_best():
@@ -865,6 +875,18 @@ def test_the_markdown_report_shows_a_finding_s_derived_quantities():
     assert "tau_s=0.002 +- 3e-05" in md
     assert "tau2_s2=2.088e-06 +- 8.355e-08" in md  # significant figures, not 6 decimals
     assert "(f_n_hz=112.5, zeta=0.7071)" in md
+    assert "Fitted together" not in md
+    # A concluded pair: its joint fit's magnitudes, not the second's fit alone.
+    joint = {"effects": ["sensor_delay", "valve_null_offset"], "test": {"accepted": True},
+             "parameters": {"sensor_delay": {"delay_s": [0.0, 0.004914]}, "valve_null_offset": {"offset_V": 0.0196}}}
+    rep |= {"conclusion": "sensor_delay+valve_null_offset",
+            "findings": [{"effect": "valve_null_offset", "rank": 2, "score": 7.0, "accepted": True,
+                          "parameters": {"offset_V": 0.006246}, "given": joint}]}
+    md = report_markdown(rep)
+    assert "Fitted together: delay_s=[0.0, 0.004914], offset_V=0.0196" in md
+    assert "offset_V=0.006246" in md
+    rep["findings"][0]["given"] = {**joint, "test": {"accepted": False}}
+    assert "Fitted together" not in report_markdown(rep)
 
 
 def test_the_null_is_the_best_on_the_fitted_tests_and_its_best_predicting_equal_elsewhere():

@@ -1027,30 +1027,22 @@ def profile_start(tr: _Fitter, cp: _Problem, name: str, states: dict, estimate, 
     # The factors double, so the least point can sit far from the profile's minimum (measured
     # on a rig with a +12 mV null offset and a 5 ms p_B delay, from the delay's fit: probe ray
     # 0, 20, 40 mV, losses 38 171, 31 390, 133 795; the pair fitted from 20 mV stopped at 19.6
-    # mV, 19 381, while held at 12 mV and released it reached 14 602.0 at 11.99 mV). Where the
-    # least point has a point on its ray to either side, one more point is taken at the vertex
-    # of the parabola through the three (a parabolic step of a line search, on the profile).
-    finite = [(r, d, pts, k) for r, d, pts in walked for k in range(1, len(pts) - 1)
-              if all(np.isfinite(pts[j][1]["loss"]) for j in (k - 1, k, k + 1))]
+    # mV, 19 381, while held at 12 mV and released it reached 14 602.0 at 11.99 mV).
     best = min(profile, key=lambda p: p["loss"] if np.isfinite(p["loss"]) else np.inf)
-    for ray, direction, pts, k in finite:
-        if pts[k][1] is not best:
-            continue
-        (f0, p0), (f1, p1), (f2, p2) = pts[k - 1:k + 2]
-        den = (f1 - f0) * (p1["loss"] - p2["loss"]) - (f1 - f2) * (p1["loss"] - p0["loss"])
-        if not den:
-            break
-        fv = f1 - 0.5 * ((f1 - f0) ** 2 * (p1["loss"] - p2["loss"]) - (f1 - f2) ** 2 * (p1["loss"] - p0["loss"])) / den
-        if not (f0 < fv < f2) or abs(fv - f1) < 0.05 * (f2 - f0):
-            break
-        th = np.asarray(p1["theta"]).copy()
-        th[idx] = th_null[idx] + fv * direction
-        th = np.clip(th, lo, hi)
-        st = p1["states"]
-        if steps > 0:
-            th, st, _, _, _ = tr.run(th, st, free, steps, lambda s: None, hold=idx)
-        profile.append(point(f"parabola {ray} x {fv:.3g}", th, st))
-        break
+    at = [(ray, d, pts[k - 1:k + 2]) for ray, d, pts in walked for k in range(1, len(pts) - 1) if pts[k][1] is best]
+    if at:
+        ray, direction, ((f0, p0), (f1, p1), (f2, p2)) = at[0]
+        L0, L1, L2 = p0["loss"], p1["loss"], p2["loss"]
+        den = (f1 - f0) * (L1 - L2) - (f1 - f2) * (L1 - L0)
+        fv = f1 - 0.5 * ((f1 - f0) ** 2 * (L1 - L2) - (f1 - f2) ** 2 * (L1 - L0)) / den if den else f1
+        if np.isfinite([L0, L1, L2]).all() and f0 < fv < f2 and abs(fv - f1) >= 0.05 * (f2 - f0):
+            th = np.asarray(p1["theta"]).copy()
+            th[idx] = th_null[idx] + fv * direction
+            th = np.clip(th, lo, hi)
+            st = p1["states"]
+            if steps > 0:
+                th, st, _, _, _ = tr.run(th, st, free, steps, lambda s: None, hold=idx)
+            profile.append(point(f"parabola {ray} x {fv:.3g}", th, st))
     return profile
 
 

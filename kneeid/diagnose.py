@@ -1089,6 +1089,85 @@ def cold_start(tr: _Fitter, cp: _Problem, name: str, theta_starts, starts, scree
     return th, st, screen
 
 
+@dataclasses.dataclass
+class NominalFit:
+    """Step 1 of :func:`diagnose`: the nominal model (thesis circuit + sensor offsets) fitted to
+    the fitted tests ``train`` (``held`` held out, :func:`diagnosis_split`). ``problem``,
+    ``fitter``: its parametrisation and LM fitter; ``theta``, ``states``: the fit (and its window
+    states); ``theta_starts``: (label, theta) of where it started and of the prior values the
+    start was made from; ``sigmas``: the noise levels the residuals are scaled by."""
+
+    problem: _Problem
+    fitter: _Fitter
+    theta: np.ndarray
+    states: dict
+    iterations: int
+    converged: bool
+    theta_starts: list
+    train: list
+    held: list
+    sigmas: dict
+
+    @property
+    def circuit(self) -> Circuit:
+        return self.problem.param.unpack(jnp.asarray(self.theta), self.problem.base)
+
+
+def nominal_fit(rec: Recording, out: Path | None = None, *, max_steps: int = 20, window: float = 1.0,
+                start: Circuit | None = None, log=print) -> NominalFit:
+    """The nominal fit of :func:`diagnose` (its step 1): the thesis circuit (or ``start``) with
+    the free-rod friction levels started from the quasi-static friction map, fitted with its
+    sensor offsets to the fitted tests for up to ``max_steps`` LM iterations, and again from the
+    prior values; the better fit is kept (and saved to ``out/nominal.npz``, reused by a rerun)."""
+    train, held = diagnosis_split(rec)
+    circuit = start if start is not None else thesis_circuit()
+    prior_circuit = circuit
+    sigmas = _sigmas(rec, list(rec.tests))
+    free_rod = [t for t in train if rec.tests[t].configuration == "cylinder_free"]
+    if free_rod:
+        from .classic import initial_friction_from_map
+
+        try:
+            circuit, _ = initial_friction_from_map(circuit, rec, free_rod, log=lambda s: None)
+        except Exception as e:  # noqa: BLE001 - the map is only a start
+            log(f"  friction map skipped: {e}")
+    # The nominal model is fitted as its own (cheaper) circuit: thesis + sensor offsets.
+    nom_prob = _problem(circuit, [])
+    nom_train = _Fitter(nom_prob, rec, train, sigmas, window)
+    log("step 1: nominal fit (thesis model + sensor offsets)")
+    saved = out / "nominal.npz" if out is not None else None
+    # Where the nominal fit starts, and the values it was made from (before the map).
+    theta_starts = [("nominal start", _theta_at(nom_prob, {}))]
+    th_prior = np.array(nom_prob.param.pack(_all_candidates(prior_circuit, [])))
+    if not np.allclose(th_prior, theta_starts[0][1]):
+        theta_starts.append(("prior values", th_prior))
+    if saved is not None and saved.exists() and list(np.load(saved)["names"]) == nom_prob.names:
+        z = np.load(saved)
+        th_n, it, conv = np.asarray(z["theta"]), int(z["iterations"]), bool(z["converged"])
+        states = dict(zip([str(k) for k in z["state_names"]], z["state_values"].tolist()))
+        log(f"  resumed the nominal fit from {saved}")
+    else:
+        th_n, states, _, it, conv = nom_train.run(theta_starts[0][1], {}, (), max_steps, log)
+        if len(theta_starts) > 1:
+            # The friction map is a start, not a finding: an effect the nominal model lacks
+            # bends it (measured on a clean rig, null_b: from the map the nominal fit stopped
+            # at 3 628, while the nominal model re-fitted from a fit started at the thesis
+            # values reached 2 458, held out 1 053 against 2 262). So the nominal model is
+            # fitted from the prior values too, and the better fit kept.
+            log("  and from the prior values, before the friction map")
+            th_2, st_2, _, it_2, conv_2 = nom_train.run(th_prior, {}, (), max_steps, log)
+            L_map, L_prior = nom_train.loss(th_n, states), nom_train.loss(th_2, st_2)
+            log(f"  nominal fit from the friction map {L_map:.1f}, from the prior values {L_prior:.1f}")
+            if L_prior < L_map:
+                th_n, states, it, conv = th_2, st_2, it_2, conv_2
+        if saved is not None:  # kept: a rerun (or a crash after this point) does not refit
+            tmp = saved.with_name("nominal.tmp.npz")
+            np.savez(tmp, theta=th_n, names=np.asarray(nom_prob.names), iterations=it, converged=conv,
+                     state_names=np.asarray(list(states)), state_values=np.asarray(list(states.values())))
+            tmp.replace(saved)
+    return NominalFit(nom_prob, nom_train, th_n, states, it, conv, theta_starts, train, held, sigmas)
+
+
 def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: int = 3, rivals: int = 1,
              alpha: float = 1e-3,
              max_steps: int = 20, candidate_steps: int = 8, profile_steps: int = 8, drop_steps: int = 8,
@@ -1118,54 +1197,11 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     candidates = list(candidates)
     log(f"kneeid diagnose: {len(rec.tests)} tests ({len(train)} fitted, {len(held)} held out); "
         f"{len(candidates)} candidate effects")
-    circuit = start if start is not None else thesis_circuit()
-    prior_circuit = circuit
-    sigmas = _sigmas(rec, list(rec.tests))
-
     # 1. nominal fit ----------------------------------------------------------------
-    free_rod = [t for t in train if rec.tests[t].configuration == "cylinder_free"]
-    if free_rod:
-        from .classic import initial_friction_from_map
-
-        try:
-            circuit, _ = initial_friction_from_map(circuit, rec, free_rod, log=lambda s: None)
-        except Exception as e:  # noqa: BLE001 - the map is only a start
-            log(f"  friction map skipped: {e}")
-    # The nominal model is fitted as its own (cheaper) circuit: thesis + sensor offsets.
-    nom_prob = _problem(circuit, [])
-    nom_train = _Fitter(nom_prob, rec, train, sigmas, window)
-    log("step 1: nominal fit (thesis model + sensor offsets)")
-    saved = out / "nominal.npz" if out is not None else None
-    # Where the nominal fit starts, and the values it was made from (before the map).
-    theta_starts = [("nominal start", _theta_at(nom_prob, {}))]
-    th_prior = np.array(nom_prob.param.pack(_all_candidates(prior_circuit, [])))
-    if not np.allclose(th_prior, theta_starts[0][1]):
-        theta_starts.append(("prior values", th_prior))
-    if saved is not None and saved.exists() and list(np.load(saved)["names"]) == nom_prob.names:
-        z = np.load(saved)
-        th_n, it, conv = np.asarray(z["theta"]), int(z["iterations"]), bool(z["converged"])
-        states = dict(zip([str(k) for k in z["state_names"]], z["state_values"].tolist()))
-        log(f"  resumed the nominal fit from {saved}")
-    else:
-        th_n, states, hist, it, conv = nom_train.run(theta_starts[0][1], {}, (), max_steps, log)
-        if len(theta_starts) > 1:
-            # The friction map is a start, not a finding: an effect the nominal model lacks
-            # bends it (measured on a clean rig, null_b: from the map the nominal fit stopped
-            # at 3 628, while the nominal model re-fitted from a fit started at the thesis
-            # values reached 2 458, held out 1 053 against 2 262). So the nominal model is
-            # fitted from the prior values too, and the better fit kept.
-            log("  and from the prior values, before the friction map")
-            th_2, st_2, _, it_2, conv_2 = nom_train.run(th_prior, {}, (), max_steps, log)
-            L_map, L_prior = nom_train.loss(th_n, states), nom_train.loss(th_2, st_2)
-            log(f"  nominal fit from the friction map {L_map:.1f}, from the prior values {L_prior:.1f}")
-            if L_prior < L_map:
-                th_n, states, it, conv = th_2, st_2, it_2, conv_2
-        if saved is not None:  # kept: a rerun (or a crash after this point) does not refit
-            tmp = saved.with_name("nominal.tmp.npz")
-            np.savez(tmp, theta=th_n, names=np.asarray(nom_prob.names), iterations=it, converged=conv,
-                     state_names=np.asarray(list(states)), state_values=np.asarray(list(states.values())))
-            tmp.replace(saved)
-    nominal = nom_prob.param.unpack(jnp.asarray(th_n), nom_prob.base)
+    nf = nominal_fit(rec, out, max_steps=max_steps, window=window, start=start, log=log)
+    nom_prob, nom_train, th_n, states, it, conv, theta_starts, sigmas = (
+        nf.problem, nf.fitter, nf.theta, nf.states, nf.iterations, nf.converged, nf.theta_starts, nf.sigmas)
+    nominal = nf.circuit
     prob = _problem(nominal, candidates)
     theta_nom = _theta_at(prob, {})
     fit_train = _Fitter(prob, rec, train, sigmas, window)
@@ -1184,7 +1220,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     # 2. mismatch ---------------------------------------------------------------------
     log("step 2: locating the mismatch")
     ids = [t for t in rec.tests]
-    sims_nom = _simulate_whole(nominal, rec, ids, log)
+    sims_nom = simulate_whole(nominal, rec, ids, log)
     m_nom = metrics(rec, sims_nom)
     mismatch = locate_mismatch(rec, sims_nom)
     log(f"  {len(mismatch)} windows with structured residuals"
@@ -1578,7 +1614,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     sims_after = {}
     if final_fit is not None:
         c_after = final_fit["circuit"]
-        sims_after = _simulate_whole(c_after, rec, ids, log)
+        sims_after = simulate_whole(c_after, rec, ids, log)
     findings = []
     by_effect = {r["effect"]: r for r in ranking}
     for r in ranking:
@@ -1609,7 +1645,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             if best_key and n == best_key[0] and sims_after:  # the concluded model's (a pair's too)
                 entry["improvement"] = _improvement(rec, m_nom, metrics(rec, sims_after), held)
             elif r["rank"] == 1:
-                entry["improvement"] = _improvement(rec, m_nom, metrics(rec, _simulate_whole(c_n, rec, ids, log)), held)
+                entry["improvement"] = _improvement(rec, m_nom, metrics(rec, simulate_whole(c_n, rec, ids, log)), held)
             entry["uncertainty"] = _effect_stderr(f["fitter"], f["problem"], f, n,
                                                   phi * max(f["correlation_train"], 1.0))
         else:
@@ -1678,7 +1714,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
     return report
 
 
-def _simulate_whole(circuit: Circuit, rec: Recording, ids, log=print) -> dict:
+def simulate_whole(circuit: Circuit, rec: Recording, ids, log=print) -> dict:
     """Whole-test simulations with each test's initial state estimated from its first 0.5 s
     (:func:`kneeid.fit.estimate_initial_states`, as ``kneeid fit`` reports its metrics): from
     the first recorded sample, its noise stays in a free rod's position for the whole test and
@@ -1932,7 +1968,8 @@ def run_diagnose_cli(args):
              plots=not args.no_plots)
 
 
-__all__ = ["diagnose", "diagnosis_split", "locate_mismatch", "regime", "score_candidates", "further_candidates",
+__all__ = ["diagnose", "nominal_fit", "NominalFit", "simulate_whole", "diagnosis_split", "locate_mismatch", "regime",
+           "score_candidates", "further_candidates",
            "profile_start", "cold_start",
            "null_refit",
            "correlation_factor", "report_markdown",

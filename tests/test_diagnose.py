@@ -911,3 +911,25 @@ def test_the_null_is_the_best_on_the_fitted_tests_and_its_best_predicting_equal_
     # A wider phi makes C an equal of B: its held-out and left-out losses are then used.
     wide = equivalent_null([a, b, c], phi=10.0, critical=10.83)
     assert (wide["loss"], wide["loss_held"], wide["loss_loo"], wide["n_equal"]) == (99.8, 50.0, 100.0, 3)
+
+
+def test_nominal_fit_fits_the_thesis_model_to_the_fitted_tests_and_is_resumed(tmp_path):
+    """Step 1 of the diagnosis on its own: on a clean rig the nominal fit takes its start's
+    loss down to the noise (2 L / n near 1: the residuals are scaled by the noise levels),
+    writes nominal.npz, and a second call resumes it without a solve."""
+    from kneeid.diagnose import nominal_fit
+
+    rec = _vessel_recording({}, seed=11)
+    lines = []
+    nf = nominal_fit(rec, tmp_path, max_steps=4, log=lines.append)
+    assert set(nf.train) | set(nf.held) == set(rec.tests) and nf.held
+    start = nf.fitter.loss(nf.theta_starts[0][1], {})
+    end = nf.fitter.loss(nf.theta, nf.states)
+    n = nf.fitter.n_residuals()  # measured: 2 L / n 1.82 at the start, 0.97 fitted
+    assert 2 * end / n < 1.3 < 2 * start / n, (start, end, n)
+    assert 1 <= nf.iterations <= 4 and (tmp_path / "nominal.npz").exists()
+    again = nominal_fit(rec, tmp_path, max_steps=4, log=lines.append)
+    assert any("resumed the nominal fit" in s for s in lines)
+    np.testing.assert_array_equal(again.theta, nf.theta)
+    assert again.fitter.loss(again.theta, again.states) == pytest.approx(end, rel=1e-12)
+    np.testing.assert_allclose(np.asarray(nf.problem.param.pack(nf.circuit)), nf.theta, rtol=0, atol=1e-9)

@@ -10,11 +10,14 @@ at a trial magnitude, at a seed of its own (not a scenario's), fits the nominal 
 held-out MAE of the whole-test simulations over the noise MAE sqrt(2 / pi) sigma (sigma the
 rig's known noise; the ratio the scenario table reports as "nominal / noise"). The clean rig
 at the same seed gives each signal's ratio r0 with nothing concealed. To first order the
-effect's misfit m is linear in its magnitude and adds to what the clean fit leaves as
-sqrt(r0^2 + m^2), so a ratio of 2 on the signal the effect shows on most needs the magnitude
-times sqrt(4 - r0^2) / sqrt(r^2 - r0^2): the ``scale`` column, applied to the trial's
-magnitude knob (``KNOBS``: which fields grow with the effect; presliding's stiffnesses
-shrink).
+effect's misfit m (in noise MAEs) is linear in its magnitude and adds to what the clean fit
+leaves as sqrt(r0^2 + m^2). Sized so that the effect alone would put a perfect model's
+residual at twice the noise (m = sqrt(3), the dev set's rule, session 23), on the signal the
+effect shows on most, the magnitude is scaled by sqrt(3 / (r^2 - r0^2)): the ``scale``
+column, applied to the trial's magnitude knob (``KNOBS``: which fields grow with the effect;
+presliding's stiffnesses shrink). Where the clean fit itself is above the noise (whole-test x
+of the free rod integrates its initial-state error: r0 1.79 on the clean trial) the scenario's
+ratio is then sqrt(r0^2 + 3), not 2.
 
 Rows are written to ``sizing.json`` after each trial (atomically; a rerun skips finished
 trials).
@@ -75,13 +78,14 @@ def ratios(effects: dict, seed: int, log) -> dict:
 
 
 def sized(effects: dict, r: dict, r0: dict) -> dict:
-    """The signal the effect shows on most (largest r^2 - r0^2) and the magnitude scale for a
-    ratio of 2 there (None where the effect does not raise any ratio)."""
+    """The signal the effect shows on most (largest r^2 - r0^2) and the magnitude scale that
+    makes the effect's own misfit there sqrt(3) noise MAEs (None where the effect does not
+    raise any ratio)."""
     excess = {s: r[s] ** 2 - r0.get(s, 1.0) ** 2 for s in r}
     sig = max(excess, key=excess.get)
     if excess[sig] <= 0:
         return {"signal": sig, "scale": None}
-    scale = float(np.sqrt(max(4.0 - r0.get(sig, 1.0) ** 2, 0.0) / excess[sig]))
+    scale = float(np.sqrt(3.0 / excess[sig]))
     name, over = next(iter(effects.items()))
     from kneeid.rig import EFFECTS
 
@@ -105,19 +109,20 @@ def main():
     for name, effects in TRIALS:
         if a.only and name not in a.only and name != "clean":
             continue
-        if name in rows:
-            continue
-        t0 = time.time()
-        r = ratios(effects, SEED, log=lambda s: print(f"[{name}] {s}", flush=True))
-        rows[name] = {"effects": effects, "seed": SEED, "ratio": r, "seconds": time.time() - t0}
-        if name != "clean":
-            rows[name] |= sized(effects, r, rows["clean"]["ratio"])
+        if name not in rows:
+            t0 = time.time()
+            r = ratios(effects, SEED, log=lambda s: print(f"[{name}] {s}", flush=True))
+            rows[name] = {"effects": effects, "seed": SEED, "ratio": r, "seconds": time.time() - t0}
+        for k, row in rows.items():  # every row from its stored ratios: the rule is applied here only
+            if k != "clean":
+                row |= sized(row["effects"], row["ratio"], rows["clean"]["ratio"])
         tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(rows, indent=1))
         tmp.replace(path)
-        print(f"{name}: " + ", ".join(f"{s} {v:.2f}" for s, v in r.items())
-              + (f"; scale {rows[name]['scale']:.3g} on {rows[name]['signal']}: {rows[name].get('sized')}"
-                 if rows[name].get("scale") else "") + f" ({rows[name]['seconds']:.0f} s)", flush=True)
+        row = rows[name]
+        print(f"{name}: " + ", ".join(f"{s} {v:.2f}" for s, v in row["ratio"].items())
+              + (f"; scale {row['scale']:.3g} on {row['signal']}: {row.get('sized')}" if row.get("scale") else "")
+              + f" ({row['seconds']:.0f} s)", flush=True)
 
 
 if __name__ == "__main__":

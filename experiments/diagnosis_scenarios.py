@@ -92,6 +92,14 @@ HELDBACK = [
     # Added in session 31 with the RC droop candidate, before any run: the droop's sag goes as
     # 1 / A_s^2 (0.69x the dev 1e-5 m^2's), and a larger inlet volume than the dev's.
     ("hb_supply_pressure_droop", {"supply_pressure_droop": {"A_s_m2": 1.2e-5, "V_s_m3": 8e-5}}, 913),
+    # Added in session 40, before any diagnosis of them: effects no held-back scenario had
+    # concealed, sized by experiments/size_scenarios.py (the nominal fit alone, seed 950) so
+    # that the effect's own misfit is sqrt(3) noise MAEs on the signal it shows on most (the
+    # rule of the small dev ones). At its dev 1.5 m the tube left the vessel tests' p_vessel at
+    # 292x the noise, and the rule's 9 mm is no tube: not added.
+    ("hb_piston_leakage", {"piston_leakage": {"G_AB_kg_s_Pa": 5.2e-12, "G_rod_kg_s_Pa": 9.7e-13}}, 914),
+    ("hb_position_dependent_friction", {"position_dependent_friction": {"bump": 0.043, "slope": 0.011}}, 915),
+    ("hb_presliding", {"presliding": {"k_N_m": [3.3e5, 1.25e5, 4.2e4]}}, 916),
 ]
 
 

@@ -100,6 +100,7 @@ HELDBACK = [
     ("hb_piston_leakage", {"piston_leakage": {"G_AB_kg_s_Pa": 5.2e-12, "G_rod_kg_s_Pa": 9.7e-13}}, 914),
     ("hb_position_dependent_friction", {"position_dependent_friction": {"bump": 0.043, "slope": 0.011}}, 915),
     ("hb_presliding", {"presliding": {"k_N_m": [3.3e5, 1.25e5, 4.2e4]}}, 916),
+    ("hb_valve_leakage_small", {"valve_leakage": {"G_kg_s_Pa": 5.7e-12}}, 918),
 ]
 
 

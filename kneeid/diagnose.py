@@ -1119,6 +1119,9 @@ def nominal_fit(rec: Recording, out: Path | None = None, *, max_steps: int = 20,
     the free-rod friction levels started from the quasi-static friction map, fitted with its
     sensor offsets to the fitted tests for up to ``max_steps`` LM iterations, and again from the
     prior values; the better fit is kept (and saved to ``out/nominal.npz``, reused by a rerun)."""
+    out = Path(out) if out is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
     train, held = diagnosis_split(rec)
     circuit = start if start is not None else thesis_circuit()
     prior_circuit = circuit

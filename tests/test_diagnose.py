@@ -921,14 +921,14 @@ def test_nominal_fit_fits_the_thesis_model_to_the_fitted_tests_and_is_resumed(tm
 
     rec = _vessel_recording({}, seed=11)
     lines = []
-    nf = nominal_fit(rec, tmp_path, max_steps=4, log=lines.append)
+    nf = nominal_fit(rec, str(tmp_path / "new"), max_steps=4, log=lines.append)  # a folder not yet made
     assert set(nf.train) | set(nf.held) == set(rec.tests) and nf.held
     start = nf.fitter.loss(nf.theta_starts[0][1], {})
     end = nf.fitter.loss(nf.theta, nf.states)
     n = nf.fitter.n_residuals()  # measured: 2 L / n 1.82 at the start, 0.97 fitted
     assert 2 * end / n < 1.3 < 2 * start / n, (start, end, n)
-    assert 1 <= nf.iterations <= 4 and (tmp_path / "nominal.npz").exists()
-    again = nominal_fit(rec, tmp_path, max_steps=4, log=lines.append)
+    assert 1 <= nf.iterations <= 4 and (tmp_path / "new" / "nominal.npz").exists()
+    again = nominal_fit(rec, tmp_path / "new", max_steps=4, log=lines.append)
     assert any("resumed the nominal fit" in s for s in lines)
     np.testing.assert_array_equal(again.theta, nf.theta)
     assert again.fitter.loss(again.theta, again.states) == pytest.approx(end, rel=1e-12)

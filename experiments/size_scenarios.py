@@ -38,7 +38,7 @@ jax.config.update("jax_enable_x64", True)
 from kneeid.diagnose import nominal_fit, simulate_whole  # noqa: E402
 from kneeid.fit import metrics  # noqa: E402
 from kneeid.protocols import diagnosis_protocols  # noqa: E402
-from kneeid.rig import VirtualRig  # noqa: E402
+from kneeid.rig import EFFECTS, VirtualRig  # noqa: E402
 
 RATE_HZ = 200.0  # as experiments/diagnosis_scenarios.py
 SEED = 950  # the trials' seed (no scenario uses it)
@@ -87,8 +87,6 @@ def sized(effects: dict, r: dict, r0: dict) -> dict:
         return {"signal": sig, "scale": None}
     scale = float(np.sqrt(3.0 / excess[sig]))
     name, over = next(iter(effects.items()))
-    from kneeid.rig import EFFECTS
-
     truth = {**EFFECTS[name]["defaults"], **over}
     new = {}
     for field, sign in KNOBS[name]:

@@ -65,8 +65,10 @@ from .signals import cycles_used, moving_average
 #: quantities; u_neutral is held: freeing it is the valve_null_offset candidate).
 NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.beta", "friction", "cylinder.dead_volumes", "effects")
 _PIN = 1e12
-#: LM iterations of a held-out prediction (window states and the parameters its prior frees).
-HELDOUT_STEPS = 8
+#: Most LM iterations of a held-out prediction (window states and the parameters its prior
+#: frees); it stops where converged. (8 left a nominal control's prediction at 1 820.2 where it
+#: converged at 1 813.3 in 13.)
+HELDOUT_STEPS = 20
 #: Start of a candidate's fit: its probe magnitude and its score estimate times these factors,
 #: walked while the loss falls, each with the nuisance parameters re-fitted, magnitude held,
 #: before the best is released (:func:`profile_start`).

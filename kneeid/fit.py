@@ -1296,12 +1296,8 @@ class SparseLM:
                 converged = bool(np.max(np.abs(g)) <= gtol * max(f, 1.0))
             else:
                 small_step = np.linalg.norm(delta) <= xtol * (np.linalg.norm(np.asarray(theta)) + xtol)
-                # A tiny decrease counts as convergence only where the quadratic model is trusted
-                # (rho near 1 with little damping), not after a short, heavily damped step.
-                flat = (history[-2] - history[-1]) <= ftol * abs(history[-2]) and rho > 0.5 and lam < 1.0
-                tiny = (history[-2] - history[-1]) <= ftol * abs(history[-2])
-                stalls = stalls + 1 if tiny else 0
-                finished = converged = bool(small_step or flat or stalls >= 3)
+                finished, stalls = _stop_after_step(history, rho, lam, small_step, stalls, ftol)
+                converged = finished
             if checkpoint is not None:  # one atomic write per iteration, with the stop decision in it
                 _save_checkpoint(checkpoint, theta, history, it, names, lam, finished, converged)
             log(f"  iteration {it:4d}  loss {history[-1]:.6g}  (data {history[-1] - self._prior(theta):.6g})"
@@ -1311,6 +1307,24 @@ class SparseLM:
             if finished:
                 break
         return theta, history, it, converged, lam
+
+
+def _stop_after_step(history, rho: float, lam: float, small_step: bool, stalls: int, ftol: float) -> tuple:
+    """(stop, stalls) after an accepted LM step whose plain loss is ``history[-1]``.
+
+    A tiny decrease counts as convergence only where the quadratic model is trusted (gain
+    ratio ``rho`` > 0.5 with damping ``lam`` < 1), not after a short, heavily damped step. A
+    rise of the plain loss is never convergence: the step was accepted on the sensitivity
+    solve's loss, and the two solves disagreeing by more than the decrease says the model is
+    not flat there (measured on a held-out prediction of a presliding fit, k 8.1e5 N/m: the
+    plain loss went 1 907.0 -> 1 916.9 at iteration 2 and the fit stopped, called converged;
+    the same prediction compiled otherwise went on to 1 453.8). Rises and tiny decreases
+    count as stalls; three in a row stop the run."""
+    drop = history[-2] - history[-1]
+    tiny = drop <= ftol * abs(history[-2])
+    flat = tiny and drop >= 0.0 and rho > 0.5 and lam < 1.0
+    stalls = stalls + 1 if tiny else 0
+    return bool(small_step or flat or stalls >= 3), stalls
 
 
 # ----------------------------------------------------------------------------- fit.json and CLI

@@ -75,6 +75,23 @@ def test_huber_loss_and_weights():
     np.testing.assert_allclose(fit._huber_weight(r, 3.0) * r, np.clip(r, -3.0, 3.0))
 
 
+def test_lm_stops_on_a_trusted_tiny_decrease_but_not_on_a_rise_of_the_plain_loss():
+    stop = sys.modules["kneeid.fit"]._stop_after_step
+    ftol = 1e-4
+    # A decrease of 0.1 on 2 757 (below ftol) with a trusted model: converged.
+    assert stop([2757.4, 2757.3], 0.9, 1e-3, False, 0, ftol) == (True, 1)
+    # The same decrease after a heavily damped step, or an untrusted model: one stall.
+    assert stop([2757.4, 2757.3], 0.9, 3.0, False, 0, ftol) == (False, 1)
+    assert stop([2757.4, 2757.3], 0.2, 1e-3, False, 0, ftol) == (False, 1)
+    # A rise of the plain loss (1 907.0 -> 1 916.9) with rho > 0.5 is a stall, not convergence.
+    assert stop([1907.0, 1916.9], 0.9, 3e-4, False, 0, ftol) == (False, 1)
+    # Three stalls in a row stop the run; a real decrease resets the count.
+    assert stop([1907.0, 1916.9], 0.9, 3e-4, False, 2, ftol) == (True, 3)
+    assert stop([1916.9, 1800.0], 0.9, 3e-4, False, 2, ftol) == (False, 0)
+    # A step below xtol stops whatever the loss did.
+    assert stop([1907.0, 1916.9], 0.9, 3e-4, True, 0, ftol)[0]
+
+
 def _vessel_protocols():
     sq = lambda lo, hi, duty: {"type": "square", "amplitude": (hi - lo) / 2, "offset": (hi + lo) / 2,
                                "frequency": 0.5, "duty": duty}

@@ -758,7 +758,10 @@ def test_leave_one_test_out_prediction_matches_the_refit_without_the_test():
     and the plain one, in other batches of windows: their error control takes other steps,
     0.2 to 0.45 per test here), so they agree to that; the prediction with the parameters
     held at the others' fit is off by 2 to 3. Measured: approximate - exact 0.17, 0.04, 0.08,
-    0.03 for the four tests; approximate - own fitted loss 0.5 to 1.6."""
+    0.03 for the four tests; approximate - own fitted loss 0.5 to 1.6. Since a rise of the
+    plain loss is a stall (fit._stop_after_step), the re-fits wander at that noise floor
+    instead of stopping at the first rise: approximate - exact -0.38 (7.2 V) and 0.05 (7.4 V)
+    on this suite's CPU setup, 0.09 and -0.07 on one device without whole-loop compilation."""
     from kneeid import thesis_circuit
     from kneeid.diagnose import _Fitter, _problem, _theta_at, loo_losses, posterior_precision
     from kneeid.fit import _sigmas
@@ -780,7 +783,7 @@ def test_leave_one_test_out_prediction_matches_the_refit_without_the_test():
         fh = _Fitter(prob, rec, [i], sig, 1.0, pin_globals=True)
         exact = fh.heldout_loss(tho, prior=posterior_precision(others, (), tho, sto), steps=10)
         assert loo[i] - own[i] > 0.3
-        assert loo[i] == pytest.approx(exact, abs=0.35)
+        assert loo[i] == pytest.approx(exact, abs=0.45)
         assert fh.heldout_loss(tho) - exact > 1.0
 
 

@@ -175,7 +175,9 @@ def main():
     ap.add_argument("--only", nargs="*")
     ap.add_argument("--max-steps", type=int, default=20)
     ap.add_argument("--candidate-steps", type=int, default=6)
-    ap.add_argument("--top", type=int, default=2)
+    # As kneeid diagnose's default: with 2, a held-back piston leakage ranked third (z 1.0, behind
+    # two candidates fitted and rejected) was never fitted; fitted, it was accepted (session 42).
+    ap.add_argument("--top", type=int, default=3, help="candidates fitted after the ranking (kneeid diagnose --top)")
     ap.add_argument("--refloor", action="store_true",
                     help="recompute the noise floor, gap and worst held-out columns of the rows already "
                          "in the summary (rows written before those columns were)")

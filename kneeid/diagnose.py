@@ -38,7 +38,9 @@ Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
    (a misfit is a smooth curve), so each LR is divided by the long-run variance factor of the
    comparison (:func:`correlation_factor`, at least 1).
    Both must pass, the cross-validated LR also without its most influential fitted test
-   (:func:`_without_largest`), and the fitted magnitude must be one the data resolve. When nothing passes the conclusion is ``none``.
+   (:func:`_without_largest`), the fitted magnitude must be one the data resolve, and the data
+   must pin it away from its null with the nominal parameters free (the marginal Wald test,
+   :func:`_wald_test`). When nothing passes the conclusion is ``none``.
 
 The report follows ``docs/spec/diagnosis-report.md`` (``report.json``), with ``report.md``
 and figures beside it.
@@ -1394,6 +1396,9 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         # A magnitude below what the data resolve (e.g. a delay of a hundredth of a sample) is
         # not a finding, whatever it does to the loss.
         resolved = all(e.resolved() for e in c_fit.effects if e.name in combo)
+        # How far the data pin each effect's magnitude away from its null with everything
+        # else the fit re-estimated free (the marginal Wald statistic, scaled in judge).
+        wald = _effect_wald(tr, cp, th, st, combo) if finite else {n: (0.0, 0) for n in combo}
         failures = tr.lm(tuple(combo)).failures + (held_fitter.lm(tuple(combo)).failures if held else [])
         if not finite:
             log(f"  {'+'.join(combo)}: the fit failed on windows the control fit kept ("
@@ -1405,7 +1410,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                "loss_loo": D, "loo": loo, "loo_left": left, "loss_effect_removed": L_drop, "loss_held_effect_removed": Lh_drop,
                "loss_loo_effect_removed": D_drop,
                "critical": _chi2_quantile(1.0 - alpha, k), "problem": cp, "fitter": tr, "circuit": c_fit,
-               "resolved": resolved, "finite": finite,
+               "resolved": resolved, "finite": finite, "wald": wald,
                "r": tr.residual_blocks(th, st, tuple(combo), over=ref) if finite else None,
                "r_held": (held_fitter.residual_blocks(thh, sh, tuple(combo), over=ref_h) if held and finite else None),
                "profile": [{k: v for k, v in p.items() if k in ("start", "loss", "parameters")} for p in profile],
@@ -1436,6 +1441,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         lr_cv = lr_loo + (lr_h if held else 0.0)
         lr_cv_robust = _without_largest(lr_cv, share)
         crit = res["critical"]
+        wald = _wald_test(res["wald"], phi * max(tau, 1.0), alpha)
         res |= {"loss_loo": D, "lr_train": lr, "lr_held": lr_h, "lr_train_independent": lr_iid, "lr_held_independent": lr_h_iid,
                 "lr_loo": lr_loo, "lr_cv": lr_cv, "lr_cv_without_largest": lr_cv_robust, "loo_lr_by_test": by_test,
                 "tests_improved": [int(sum(v > 0 for v in share.values())), len(share)],
@@ -1444,8 +1450,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 # The cross-validated deviance (every test predicted, nothing to penalise):
                 # how accepted candidates that are not nested in each other are ranked.
                 "criterion": 2.0 * D / phi + (2.0 * Lh / phi_h if held else 0.0),
+                "wald_marginal": wald,
                 "accepted": bool(res["finite"] and lr >= crit and lr_cv >= crit and lr_cv_robust >= crit
-                                 and (lr_h >= 0.0 if held else True) and res["resolved"])}
+                                 and (lr_h >= 0.0 if held else True) and res["resolved"]
+                                 and all(w["determined"] for w in wald.values()))}
         log(f"  {'+'.join(combo):40s} against the {null['model']} (loss {null['loss']:.1f}, held out "
             f"{null['loss_held']:.1f}): correlation factor tau {tau:.2f} (fitted), {tau_h:.2f} (held out); "
             f"LR as if independent {lr_iid:.1f}, {lr_h_iid:.1f}")
@@ -1453,6 +1461,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             f"(left out one by one {lr_loo:.1f}; {lr_cv_robust:.1f} without its largest test)  (chi2 crit {crit:.1f}, "
             f"k {res['k']}){'' if res['resolved'] else ', magnitude below resolution'} -> "
             f"{'accepted' if res['accepted'] else 'rejected'}")
+        log(f"  {'':40s} magnitude from its null, the nominal parameters free: " + _wald_line(wald))
         if out is not None:  # partial results of a long run are kept (a candidate judged again replaces its entry)
             done[:] = [d for d in done if d["combo"] != list(combo)]
             done.append({k: res[k] for k in ("combo", "loss", "loss_held", "loss_loo", "loss_effect_removed",
@@ -1461,7 +1470,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                               "lr_held_independent", "correlation_train", "correlation_heldout", "critical",
                                               "null_model", "null_loss", "null_loss_heldout", "null_loss_loo", "criterion",
                                               "loo_lr_by_test", "tests_improved", "loo_left",
-                                              "resolved", "accepted", "profile", "cold_start", "origin", "failures")} | {"parameters": {
+                                              "resolved", "wald_marginal", "accepted", "profile", "cold_start", "origin",
+                                              "failures")} | {"parameters": {
                 e.name: e.values() for e in res["circuit"].effects if e.name in combo}})
             _write_json(out / "candidate_fits.json", {"control_loss": L_ctrl, "control_loss_heldout": L_held_ctrl,
                                                       "fits": done})
@@ -1578,15 +1588,17 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         lr2_cv = (2.0 * (_loo_against(single["loo"], null["loo"]) - _loo_against(fp["loo"], single["loo"])) / phi2
                   / max(tau2, 1.0) + (lr2_h if held else 0.0))
         lr2_cv_robust = _without_largest(lr2_cv, _loo_shares(fp["loo"], single["loo"], phi2 * max(tau2, 1.0)))
+        wald2 = _wald_test({pair[1]: fp["wald"][pair[1]]}, phi2 * max(tau2, 1.0), alpha)
         log(f"  second effect given the first: correlation factor tau {tau2:.2f} (fitted), {tau2_h:.2f} (held out)")
         log(f"  second effect given the first: train LR {lr2:.1f}, held-out LR {lr2_h:.1f}, cross-validated LR "
             f"{lr2_cv:.1f} ({lr2_cv_robust:.1f} without its largest test) (crit {crit2:.1f})")
+        log("  second effect given the first: magnitude from its null, the others free: " + _wald_line(wald2))
         ok = bool(fp["finite"] and lr2 >= crit2 and lr2_cv >= crit2 and lr2_cv_robust >= crit2
-                  and (lr2_h >= 0.0 or not held) and fp["resolved"])
+                  and (lr2_h >= 0.0 or not held) and fp["resolved"] and wald2[pair[1]]["determined"])
         return {"effects": list(pair), "train_lr": lr2, "heldout_lr": lr2_h, "cv_lr": lr2_cv,
                 "cv_lr_without_largest_test": lr2_cv_robust, "critical": crit2, "df": k2, "alpha": alpha,
                 "correlation_train": tau2, "correlation_heldout": tau2_h, "overdispersion_train": phi2,
-                "overdispersion_heldout": phi2_h, "given": pair[0],
+                "overdispersion_heldout": phi2_h, "given": pair[0], "wald_marginal": wald2,
                 "null_model": single.get("model", f"{pair[0]}'s own fit"), "accepted": ok}
 
     # The best two accepted alone are fitted together; where that leaves one effect, the
@@ -1643,6 +1655,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                              "cv_lr_without_largest_test": f["lr_cv_without_largest"],
                              "null_loss_loo": f["null_loss_loo"], "loo_lr_by_test": f["loo_lr_by_test"],
                              "tests_improved": f["tests_improved"], "tests_left_to_heldout": f["loo_left"],
+                             "wald_marginal": f["wald_marginal"][n],
                              "fit_start": "the nominal control fit" if f["origin"] == "warm" else f["origin"]}
             # Whole-test simulations (initial states estimated, every test) cost minutes each on
             # a large recording (~5 min per candidate on the bundled data): taken for the
@@ -1678,7 +1691,11 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 f" Fitted together with {mine['given']}: against {mine['given']} alone the likelihood-ratio "
                 f"statistic is {mine['train_lr']:.1f} on the fitted tests, {mine['heldout_lr']:.1f} held out and "
                 f"{mine['cv_lr']:.1f} cross-validated ({mine['cv_lr_without_largest_test']:.1f} without its most "
-                f"influential test) against a critical {mine['critical']:.1f}, so as a second effect it is "
+                f"influential test) against a critical {mine['critical']:.1f}"
+                + ("" if mine["wald_marginal"][n]["determined"] else
+                   f", but with the others free the data do not pin its magnitude away from its null (marginal Wald "
+                   f"{mine['wald_marginal'][n]['statistic']:.1f} against {mine['wald_marginal'][n]['critical']:.1f})")
+                + f", so as a second effect it is "
                 f"{'accepted' if mine['accepted'] else 'not supported'}.")
         findings.append(entry)
     if not conclusion_effects:
@@ -1775,6 +1792,77 @@ def _improvement(rec, before: dict, after: dict, held) -> dict:
     return best[1] if best else {}
 
 
+def _marginal_precision(H, idx) -> tuple:
+    """(H_ee, S, none) of the entries ``idx`` of a precision ``H`` (:func:`posterior_precision`):
+    their own block, its Schur complement S over every other free entry (not pinned, with
+    curvature: the re-estimated nominal parameters and other effects), and the entries of
+    ``idx`` with no curvature (no fitted test informs them)."""
+    idx = np.asarray(idx, int)
+    Hee = H[np.ix_(idx, idx)]
+    none = np.diag(Hee) <= 1e-12 * max(np.diag(Hee).max(initial=0.0), 1e-300)
+    d = np.diag(H)
+    nuis = np.setdiff1d(np.flatnonzero((d < 1e10) & (d > 1e-12 * max(d[d < 1e10].max(initial=0.0), 1e-300))), idx)
+    S = Hee - H[np.ix_(idx, nuis)] @ _truncated_solve(H[np.ix_(nuis, nuis)])(H[np.ix_(nuis, idx)]) if len(nuis) else Hee
+    return Hee, 0.5 * (S + S.T), none
+
+
+def _wald(S, d, keep, rcond: float = 1e-12) -> tuple:
+    """(W, k): the Wald statistic d_K^T C_KK^+ d_K of an effect's distance ``d`` from its null
+    (theta units) over its entries ``keep`` (bool), C = S^+ the covariance of all its entries
+    with the others re-estimated (S from :func:`_marginal_precision`, so an entry outside
+    ``keep`` -- presliding's log stiffness, which has no null value -- is marginalised), and
+    k the rank of C_KK. Unscaled: W / phi is the statistic at over-dispersion phi."""
+    keep = np.asarray(keep, bool)
+    if not keep.any():
+        return 0.0, 0
+    C = np.linalg.pinv(S, rcond=rcond)
+    Ck = C[np.ix_(keep, keep)]
+    w, V = np.linalg.eigh(0.5 * (Ck + Ck.T))
+    ok = w > rcond * max(w.max(initial=0.0), 1e-300)
+    c = V[:, ok].T @ np.asarray(d, float)[keep]
+    return float(np.sum(c * c / w[ok])), int(ok.sum())
+
+
+def _effect_wald(fitter, prob, th, st, combo) -> dict:
+    """Per effect of ``combo``: the unscaled Wald statistic and its rank (:func:`_wald`) of the
+    fitted distance from its null at a fit (``th``, window states ``st``), with every other
+    entry the fit re-estimated free (marginal). Entries of a "log" leaf have no null value and
+    are marginalised, not tested; those no fitted test informs are left out."""
+    H = posterior_precision(fitter, tuple(combo), th, st)
+    null = _theta_at(prob, {n: LIBRARY[n].null for n in combo})
+    out = {}
+    for n in combo:
+        idx = prob.effect_slices[n]
+        _, S, none = _marginal_precision(H, idx)
+        linear = np.concatenate([np.full(int(np.size(LIBRARY[n].null[f])), kind != "log")
+                                 for f, (kind, _) in LIBRARY[n].parameters.items()])
+        out[n] = _wald(S, np.asarray(th)[idx] - null[idx], linear & ~none)
+    return out
+
+
+def _wald_test(wald: dict, phi: float, alpha: float) -> dict:
+    """The marginal Wald test of each effect (name -> unscaled (W, k) of :func:`_effect_wald`)
+    at over-dispersion ``phi`` (the comparison's, correlation factor included) and level
+    ``alpha``: an effect is *determined* when W / phi reaches chi2_k(1 - alpha). A loss gain
+    whose magnitude the data do not pin away from the null with the nominal parameters free is
+    a move of the nuisance along a direction the effect shares with them, not a finding:
+    measured on a rig with 5.7e-12 kg/(s Pa) valve leakage, a +0.22 mV null offset fitted as its
+    second effect (second-effect train LR 12.0, held-out 19.3, crit 10.8) had a marginal
+    standard error of 1.49 mV (W 0.02), while a concealed -2.5 mV offset was fitted at
+    -1.99 +- 0.23 mV and the leakage itself at 4.68e-12 +- 0.84e-12."""
+    out = {}
+    for n, (w, k) in wald.items():
+        stat = w / max(phi, 1e-300)
+        crit = _chi2_quantile(1.0 - alpha, k) if k else float("inf")
+        out[n] = {"statistic": stat, "df": k, "critical": crit, "determined": bool(k and stat >= crit)}
+    return out
+
+
+def _wald_line(wald: dict) -> str:
+    return "; ".join(f"{n} Wald {w['statistic']:.1f} (df {w['df']}, crit {w['critical']:.1f})"
+                     + ("" if w["determined"] else ", not determined by the data") for n, w in wald.items())
+
+
 def _effect_stderr(fitter, prob, f, name, phi) -> dict:
     """Standard errors of the effect's parameters (SI) from the Gauss-Newton curvature at its
     fit (the window states marginalised, :func:`posterior_precision`'s J^T J, taken by the
@@ -1787,18 +1875,11 @@ def _effect_stderr(fitter, prob, f, name, phi) -> dict:
     the fit's start left it at."""
     try:
         H = posterior_precision(fitter, tuple(f["combo"]), f["theta"], f["states"])
-        idx = prob.effect_slices[name]
-        Hee = H[np.ix_(idx, idx)]
-        none = np.diag(Hee) <= 1e-12 * max(np.diag(Hee).max(initial=0.0), 1e-300)
+        Hee, S, none = _marginal_precision(H, prob.effect_slices[name])
         cov = np.linalg.pinv(Hee, rcond=1e-12) * phi
         se_theta = np.sqrt(np.maximum(np.diag(cov), 0.0))
         se_theta[none] = np.nan
-        # Marginal: the nominal parameters the fit re-estimated free too (the Schur
-        # complement of their block), those pinned or no fitted test informs left out.
-        d = np.diag(H)
-        nuis = np.setdiff1d(np.flatnonzero((d < 1e10) & (d > 1e-12 * max(d[d < 1e10].max(initial=0.0), 1e-300))), idx)
-        S = Hee - H[np.ix_(idx, nuis)] @ _truncated_solve(H[np.ix_(nuis, nuis)])(H[np.ix_(nuis, idx)]) if len(nuis) else Hee
-        se_marg = np.sqrt(np.maximum(np.diag(np.linalg.pinv(0.5 * (S + S.T), rcond=1e-12) * phi), 0.0))
+        se_marg = np.sqrt(np.maximum(np.diag(np.linalg.pinv(S, rcond=1e-12) * phi), 0.0))
         se_marg[none] = np.nan
     except Exception:  # noqa: BLE001 - an uncertainty is a report, never a failure
         return {}
@@ -1838,6 +1919,10 @@ def _evidence(name, entry, r, mismatch, f) -> str:
                  f"{f['lr_cv']:.1f} cross-validated over all tests ({f['lr_cv_without_largest']:.1f} without its "
                  f"most influential fitted test) against a critical {f['critical']:.1f}"
                  + ("" if f.get("resolved", True) else ", but its fitted magnitude is below what the data resolve")
+                 + ("" if all(w["determined"] for w in f.get("wald_marginal", {}).values()) else
+                    ", but with the nominal parameters free the data do not pin its magnitude away from its null "
+                    "(marginal Wald " + ", ".join(f"{w['statistic']:.1f}" for w in f["wald_marginal"].values())
+                    + " against " + ", ".join(f"{w['critical']:.1f}" for w in f["wald_marginal"].values()) + ")")
                  + f", so the effect is {'accepted' if f['accepted'] else 'not supported'}.")
         if f.get("loo_lr_by_test"):
             best = ", ".join(f"{t} ({v:.1f})" for t, v in list(f["loo_lr_by_test"].items())[:3])

@@ -94,6 +94,8 @@ def test_a_concealed_valve_null_offset_is_found_modelled_and_accepted(tmp_path):
     assert rep["conclusion"].split("+")[0] == "valve_null_offset"
     assert top["parameters"]["offset_V"] == pytest.approx(0.05, rel=0.3)
     assert 0.0 < top["uncertainty"]["offset_V_se"] < 0.3 * 0.05
+    wald = top["test"]["wald_marginal"]
+    assert wald["determined"] and wald["df"] == 1 and wald["statistic"] > 10.0 * wald["critical"]
     assert "improvement" in top
     doc = json.loads((tmp_path / "report.json").read_text())
     assert doc["format"] == "kneeid-diagnosis" and doc["format_version"] == 1
@@ -863,6 +865,45 @@ def test_effect_standard_errors_conditional_and_marginal(monkeypatch):
     line = D._fmt_parameter("offset_V", 0.0123, out)
     assert line.startswith("offset_V=0.0123 +- ") and float(line.split("+- ")[1]) == pytest.approx(
         out["offset_V_se_marginal"], rel=5e-4)  # four significant figures
+
+
+def test_marginal_wald_discounts_what_a_collinear_nuisance_can_carry(monkeypatch):
+    """``_effect_wald`` / ``_wald_test``: the statistic is d^2 (H_ee - H_en H_nn^-1 H_ne) for
+    one effect entry (d its distance from the null, theta units) over the over-dispersion; a
+    pinned entry carries none of it; an entry of a "log" leaf (presliding's stiffness, no null
+    value) is marginalised, not tested. A nuisance at correlation 0.999 with the effect turns a
+    conditional statistic of 40 into 0.08: not determined, where the conditional test passes."""
+    import types
+
+    import kneeid.diagnose as D
+
+    N, rho, phi = 1.0e4, 0.999, 1.0
+    d = np.sqrt(40.0 / N)
+    H = np.zeros((4, 4))
+    H[np.ix_([0, 1], [0, 1])] = N * np.array([[1.0, rho], [rho, 1.0]])
+    H[2, 2] = D._PIN                      # pinned, couplings zeroed (as posterior_precision)
+    monkeypatch.setattr(D, "posterior_precision", lambda *args, **kw: H)   # entry 3: no curvature
+    null = np.zeros(4)
+    monkeypatch.setattr(D, "_theta_at", lambda prob, values: null)
+    prob = types.SimpleNamespace(effect_slices={"valve_null_offset": np.array([0])})
+    th = np.array([d, 0.3, 0.0, 0.0])
+    [(w, k)] = D._effect_wald(None, prob, th, {}, ["valve_null_offset"]).values()
+    assert k == 1 and w == pytest.approx(d * d * N * (1.0 - rho * rho), rel=1e-8)
+    assert w == pytest.approx(0.08, rel=1e-2)
+    test = D._wald_test({"valve_null_offset": (w, k)}, phi, 1e-3)["valve_null_offset"]
+    assert not test["determined"] and test["critical"] == pytest.approx(_chi2_quantile(0.999, 1), rel=1e-12)
+    assert D._wald_test({"valve_null_offset": (d * d * N, 1)}, phi, 1e-3)["valve_null_offset"]["determined"]
+    assert D._wald_test({"x": (1e9, 0)}, phi, 1e-3)["x"]["determined"] is False   # nothing informed
+    # Presliding: phi (clip01, null 0) tested, k (log) marginalised: W = d_phi^2 / C_phi,phi.
+    Hp = np.array([[50.0, 30.0, 10.0], [30.0, 40.0, 0.0], [10.0, 0.0, 20.0]])  # phi, k, a nuisance
+    monkeypatch.setattr(D, "posterior_precision", lambda *args, **kw: Hp)
+    probp = types.SimpleNamespace(effect_slices={"presliding": np.array([0, 1])})
+    nullp = np.array([0.0, 0.7, 0.0])
+    monkeypatch.setattr(D, "_theta_at", lambda prob, values: nullp)
+    thp = np.array([0.4, 1.9, 0.2])
+    [(wp, kp)] = D._effect_wald(None, probp, thp, {}, ["presliding"]).values()
+    S = Hp[:2, :2] - np.outer(Hp[:2, 2], Hp[2, :2]) / Hp[2, 2]
+    assert kp == 1 and wp == pytest.approx(0.4**2 / np.linalg.inv(S)[0, 0], rel=1e-10)
 
 
 def test_the_markdown_report_shows_a_finding_s_derived_quantities():

@@ -1441,7 +1441,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         lr_cv = lr_loo + (lr_h if held else 0.0)
         lr_cv_robust = _without_largest(lr_cv, share)
         crit = res["critical"]
-        wald = _wald_test(res["wald"], phi * max(tau, 1.0), alpha)
+        # The Wald test's variance is the fitted model's own (its residuals' over-dispersion),
+        # not the null's: the nominal fit's phi holds the effect's misfit (on the PK seal's
+        # real recordings 3.4x the pressure dependence's, which scaled its Wald 30.0 to 8.6).
+        wald = _wald_test(res["wald"], max(2.0 * L / max(n_train, 1), 1e-12) * max(tau, 1.0), alpha)
         res |= {"loss_loo": D, "lr_train": lr, "lr_held": lr_h, "lr_train_independent": lr_iid, "lr_held_independent": lr_h_iid,
                 "lr_loo": lr_loo, "lr_cv": lr_cv, "lr_cv_without_largest": lr_cv_robust, "loo_lr_by_test": by_test,
                 "tests_improved": [int(sum(v > 0 for v in share.values())), len(share)],
@@ -1588,7 +1591,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         lr2_cv = (2.0 * (_loo_against(single["loo"], null["loo"]) - _loo_against(fp["loo"], single["loo"])) / phi2
                   / max(tau2, 1.0) + (lr2_h if held else 0.0))
         lr2_cv_robust = _without_largest(lr2_cv, _loo_shares(fp["loo"], single["loo"], phi2 * max(tau2, 1.0)))
-        wald2 = _wald_test({pair[1]: fp["wald"][pair[1]]}, phi2 * max(tau2, 1.0), alpha)
+        wald2 = _wald_test({pair[1]: fp["wald"][pair[1]]}, max(2.0 * fp["loss"] / max(n_train, 1), 1e-12)
+                           * max(tau2, 1.0), alpha)
         log(f"  second effect given the first: correlation factor tau {tau2:.2f} (fitted), {tau2_h:.2f} (held out)")
         log(f"  second effect given the first: train LR {lr2:.1f}, held-out LR {lr2_h:.1f}, cross-validated LR "
             f"{lr2_cv:.1f} ({lr2_cv_robust:.1f} without its largest test) (crit {crit2:.1f})")
@@ -1842,7 +1846,8 @@ def _effect_wald(fitter, prob, th, st, combo) -> dict:
 
 def _wald_test(wald: dict, phi: float, alpha: float) -> dict:
     """The marginal Wald test of each effect (name -> unscaled (W, k) of :func:`_effect_wald`)
-    at over-dispersion ``phi`` (the comparison's, correlation factor included) and level
+    at over-dispersion ``phi`` (the fitted model's own, times the comparison's correlation
+    factor) and level
     ``alpha``: an effect is *determined* when W / phi reaches chi2_k(1 - alpha). A loss gain
     whose magnitude the data do not pin away from the null with the nominal parameters free is
     a move of the nuisance along a direction the effect shares with them, not a finding:

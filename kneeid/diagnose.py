@@ -1668,8 +1668,10 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                 entry["improvement"] = _improvement(rec, m_nom, metrics(rec, sims_after), held)
             elif r["rank"] == 1:
                 entry["improvement"] = _improvement(rec, m_nom, metrics(rec, simulate_whole(c_n, rec, ids, log)), held)
+            # At the over-dispersion of its Wald test (the fit's own, times the correlation
+            # factor): the marginal error and the test agree, (value / se)^2 = W for one entry.
             entry["uncertainty"] = _effect_stderr(f["fitter"], f["problem"], f, n,
-                                                  phi * max(f["correlation_train"], 1.0))
+                                                  f["wald_marginal"][n]["overdispersion"])
         else:
             entry["parameters"] = {}
         # The pair test this finding takes part in: the first effect's is the concluded (or
@@ -1685,7 +1687,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
             if f is None:  # scored given the first, fitted only with it
                 entry["parameters"] = entry["given"]["parameters"][n]
                 entry["uncertainty"] = _effect_stderr(fp["fitter"], fp["problem"], fp, n,
-                                                      mine["overdispersion_train"] * max(fp["correlation_train"], 1.0))
+                                                      mine["wald_marginal"][n]["overdispersion"])
         entry["evidence"] = _evidence(n, entry, r, mismatch, f)
         if fp is not None and n != mine["given"]:
             r2 = next((q for g in given for q in g["ranking"] if q["effect"] == n), None)
@@ -1852,14 +1854,14 @@ def _wald_test(wald: dict, phi: float, alpha: float) -> dict:
     whose magnitude the data do not pin away from the null with the nominal parameters free is
     a move of the nuisance along a direction the effect shares with them, not a finding:
     measured on a rig with 5.7e-12 kg/(s Pa) valve leakage, a +0.22 mV null offset fitted as its
-    second effect (second-effect train LR 12.0, held-out 19.3, crit 10.8) had a marginal
-    standard error of 1.49 mV (W 0.02), while a concealed -2.5 mV offset was fitted at
-    -1.99 +- 0.23 mV and the leakage itself at 4.68e-12 +- 0.84e-12."""
+    second effect (second-effect train LR 12.0, held-out 19.3, crit 10.8) had W 0.9: within
+    about one marginal standard error of zero; the leakage's own W was about 98."""
     out = {}
     for n, (w, k) in wald.items():
         stat = w / max(phi, 1e-300)
         crit = _chi2_quantile(1.0 - alpha, k) if k else float("inf")
-        out[n] = {"statistic": stat, "df": k, "critical": crit, "determined": bool(k and stat >= crit)}
+        out[n] = {"statistic": stat, "df": k, "critical": crit, "determined": bool(k and stat >= crit),
+                  "overdispersion": phi}
     return out
 
 

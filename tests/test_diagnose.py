@@ -96,6 +96,9 @@ def test_a_concealed_valve_null_offset_is_found_modelled_and_accepted(tmp_path):
     assert 0.0 < top["uncertainty"]["offset_V_se"] < 0.3 * 0.05
     wald = top["test"]["wald_marginal"]
     assert wald["determined"] and wald["df"] == 1 and wald["statistic"] > 10.0 * wald["critical"]
+    # The reported marginal error is the test's: (value / se)^2 = W for a one-entry effect.
+    assert (top["parameters"]["offset_V"] / top["uncertainty"]["offset_V_se_marginal"]) ** 2 == pytest.approx(
+        wald["statistic"], rel=1e-6)
     assert "improvement" in top
     doc = json.loads((tmp_path / "report.json").read_text())
     assert doc["format"] == "kneeid-diagnosis" and doc["format_version"] == 1

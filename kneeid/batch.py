@@ -96,8 +96,10 @@ def stack(inputs: list[TestInputs], hold_time: bool = False) -> tuple[TestInputs
     padded, masks = [], []
     for i in inputs:
         m = int(i.t.shape[0])
-        fields = {}
+        fields = {"uniform": all(j.uniform for j in inputs)}
         for name in TestInputs.__dataclass_fields__:
+            if name == "uniform":
+                continue
             v = np.asarray(getattr(i, name))
             if v.ndim == 1 and name in ("t",):
                 v = _pad(v, n, "edge" if hold_time else "time")

@@ -51,7 +51,10 @@ class TestInputs(eqx.Module):
     initial [p_vessel or p_A, p_B, x, v]; x_fixed: rod position of fixed-rod tests (m); delay:
     tube transport delay (s); tube_volume: tube volume added to each load (m^3); x_drive,
     p_A_drive, p_B_drive: position and chamber pressures of driven tests at the sample times;
-    piston_area, rod_area, driven_mass: geometry and moving mass of driven tests.
+    piston_area, rod_area, driven_mass: geometry and moving mass of driven tests; t_step,
+    hold_step: the sample interval and the control period (s), and ``uniform`` (static) whether
+    both grids are uniform to within a quarter of their step (:func:`make_inputs` decides), so
+    that the sample and hold index at a time come from one division instead of a binary search.
     """
 
     __test__ = False  # not a pytest test class
@@ -71,18 +74,75 @@ class TestInputs(eqx.Module):
     piston_area: Array
     rod_area: Array
     driven_mass: Array
+    t_step: Array
+    hold_step: Array
+    uniform: bool = eqx.field(static=True, default=False)
 
     def hold_index(self, t) -> Array:
         """Index of the control period that holds the command at time ``t`` (after the delay)."""
-        k = jnp.searchsorted(self.t_hold, t - self.delay, side="right") - 1
+        k = _grid_index(self.t_hold, t - self.delay, self.hold_step if self.uniform else None)
         return jnp.clip(k, 0, self.u_hold.shape[0] - 1)
 
     def command(self, t) -> Array:
         """Held command u(t - delay) in V."""
         return self.u_hold[self.hold_index(t)]
 
+    def sampled(self, t, values) -> Array:
+        """``values`` (..., N) given at the sample times, linearly interpolated at time ``t`` (s)
+        and held beyond the ends: ``jnp.interp``'s arithmetic, so the same numbers."""
+        return _interp(t, self.t, values, self.t_step if self.uniform else None)
+
     def supply(self, t) -> Array:
-        return jnp.interp(t, self.t, self.p_supply)
+        """Supply pressure (Pa) at time ``t``."""
+        return self.sampled(t, self.p_supply)
+
+
+#: Largest deviation of a grid from uniform, in steps, for which :func:`_grid_index`'s guess
+#: is within one of the true index.
+_UNIFORM_SLACK = 0.25
+
+
+def _uniform_step(x) -> float | None:
+    """The step h of a grid x_i = x_0 + i h + d_i with every |d_i| <= ``_UNIFORM_SLACK`` h
+    (1.0 for a single point), or None (not uniform, or traced)."""
+    if isinstance(x, jax.core.Tracer):
+        return None
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 1 or x.shape[0] < 2:
+        return 1.0 if x.ndim == 1 and x.shape[0] == 1 else None
+    h = (x[-1] - x[0]) / (x.shape[0] - 1)
+    if not h > 0 or np.max(np.abs(x - (x[0] + h * np.arange(x.shape[0])))) > _UNIFORM_SLACK * h:
+        return None
+    return float(h)
+
+
+def _grid_index(xp, x, step=None) -> Array:
+    """``searchsorted(xp, x, side="right") - 1`` for a scalar ``x``: the last knot at or before
+    ``x`` (-1 before the first; 0 there where ``step`` is given). With the uniform ``step`` of
+    ``xp`` (:func:`_uniform_step`) the index is guessed as floor((x - xp[0]) / step), within one
+    of the truth, and corrected by one comparison each way: XLA's CPU backend runs a binary
+    search as a loop, and at every evaluation of the rates the two searches (hold period,
+    supply sample) cost a quarter of the free rod's solve (5 500 samples, 550 periods)."""
+    if step is None:
+        return jnp.searchsorted(xp, x, side="right") - 1
+    n = xp.shape[0]
+    k = jnp.clip(jnp.floor((x - xp[0]) / step).astype(int), 0, n - 1)
+    up = (k < n - 1) & (xp[jnp.minimum(k + 1, n - 1)] <= x)
+    down = (k > 0) & (xp[k] > x)
+    return k + up.astype(k.dtype) - down.astype(k.dtype)
+
+
+def _interp(x, xp, fp, step=None) -> Array:
+    """``jnp.interp(x, xp, fp)`` for a scalar ``x`` (held beyond the ends, the same arithmetic;
+    ``fp`` may carry leading axes read at the same ``x``), its knot found by
+    :func:`_grid_index`."""
+    i = jnp.clip(_grid_index(xp, x, step) + 1, 1, xp.shape[0] - 1)
+    dx = xp[i] - xp[i - 1]
+    dx0 = jnp.abs(dx) <= np.spacing(np.finfo(xp.dtype).eps)  # as jnp.interp: repeated knots
+    f0 = fp[..., i - 1]
+    f = jnp.where(dx0, f0, f0 + ((x - xp[i - 1]) / jnp.where(dx0, 1, dx)) * (fp[..., i] - f0))
+    f = jnp.where(x < xp[0], fp[..., 0], f)
+    return jnp.where(x > xp[-1], fp[..., -1], f)
 
 
 def make_inputs(t, u_hold, t_hold, p_supply=None, *, channel=0, volume=0.0, initial=None,
@@ -92,6 +152,7 @@ def make_inputs(t, u_hold, t_hold, p_supply=None, *, channel=0, volume=0.0, init
     if not isinstance(t_hold, jax.core.Tracer) and np.ndim(t_hold) == 1 and not np.all(np.diff(np.asarray(t_hold)) > 0):
         # The hold steps are the solver's jump times, which _HoldJumps needs strictly increasing.
         raise ValueError("make_inputs: t_hold (the command's hold times) must be strictly increasing")
+    t_step, hold_step = _uniform_step(t), _uniform_step(t_hold)
     t = jnp.asarray(t, dtype=float)
     n = t.shape[0]
     full = lambda v, default: jnp.full((n,), default) if v is None else jnp.asarray(v, dtype=float)
@@ -105,7 +166,10 @@ def make_inputs(t, u_hold, t_hold, p_supply=None, *, channel=0, volume=0.0, init
                       p_A_drive=full(p_A_drive, P_ATM), p_B_drive=full(p_B_drive, P_ATM),
                       piston_area=jnp.asarray(piston_area, dtype=float),
                       rod_area=jnp.asarray(rod_area, dtype=float),
-                      driven_mass=jnp.asarray(driven_mass, dtype=float))
+                      driven_mass=jnp.asarray(driven_mass, dtype=float),
+                      t_step=jnp.asarray(t_step or 0.0, dtype=float),
+                      hold_step=jnp.asarray(hold_step or 0.0, dtype=float),
+                      uniform=t_step is not None and hold_step is not None)
 
 
 class SolverSettings(eqx.Module):
@@ -229,14 +293,15 @@ class Circuit(eqx.Module):
     def prepare(self, inputs: TestInputs) -> dict:
         """What is computed once per simulation: the effects' ``AbstractEffect.prepare`` and,
         where no effect changes the command the valve sees, the valve's table parameters at
-        every held command (``"_valve"``, :meth:`Valve.path_parameters`): the command is
-        constant over a control period, so the tables need not be read at every evaluation of
-        the rates."""
+        every held command with the flow function's knots of them (``"_valve"``,
+        :meth:`Valve.path_parameters`): the command is constant over a control period, so the
+        tables need not be read, nor the flow's regularisation near zero flow set up, at every
+        evaluation of the rates (together a third of a free rod's rates)."""
         from .effects import AbstractEffect
 
         aux = {e.name: e.prepare(inputs) for e in self.effects}
         if all(type(e).command is AbstractEffect.command for e in self.effects):
-            aux["_valve"] = self.valve.path_parameters(inputs.u_hold)
+            aux["_valve"] = self.valve.path_parameters(inputs.u_hold, knots=True)
         return aux
 
     @staticmethod
@@ -447,9 +512,7 @@ class Circuit(eqx.Module):
             result, steps = jnp.asarray(0), jnp.asarray(0)
         else:
             def field(tt, zz, args):
-                vv = jnp.interp(tt, t, v)
-                xx = jnp.interp(tt, t, x)
-                pa, pb = jnp.interp(tt, t, inputs.p_A_drive), jnp.interp(tt, t, inputs.p_B_drive)
+                vv, xx, pa, pb = inputs.sampled(tt, jnp.stack([v, x, inputs.p_A_drive, inputs.p_B_drive]))
                 zf, ze = split(zz)
                 ctx = {"v": vv, "x": xx, "p_A": pa, "p_B": pb, "stroke": self.cylinder.stroke,
                        "friction_model": self.friction}

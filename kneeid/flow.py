@@ -42,17 +42,26 @@ def _soft_positive(d: Array, width: float) -> Array:
     return jnp.where(d >= width, d, cubic)
 
 
-def _regularised(f, r: Array, r0: Array, band: Array, width: float) -> Array:
-    """``f(r)`` for ``r <= r0 - band``; C1 quadratic to zero at ``r0``; zero beyond ``r0``.
-
-    ``f`` must be finite with a finite derivative at ``r0 - band`` and decrease to zero at
-    ``r0`` like a square root (the subsonic branch of every flow function here).
-    """
+def _knot(f, r0: Array, band: Array) -> tuple[Array, Array]:
+    """(c1, c2) of :func:`_regularised`'s quadratic c1 d + c2 d^2 in d = r0 - r, matching value
+    and slope of ``f`` at ``r0 - band``: constants of an orifice's table parameters."""
     rb = r0 - band
     f0, df = jax.jvp(f, (rb,), (jnp.ones_like(rb),))
     s0 = -df  # slope in d = r0 - r, positive
     c2 = (s0 * band - f0) / band**2
     c1 = (2.0 * f0 - s0 * band) / band
+    return c1, c2
+
+
+def _regularised(f, r: Array, r0: Array, band: Array, width: float, knot=None) -> Array:
+    """``f(r)`` for ``r <= r0 - band``; C1 quadratic to zero at ``r0``; zero beyond ``r0``.
+
+    ``f`` must be finite with a finite derivative at ``r0 - band`` and decrease to zero at
+    ``r0`` like a square root (the subsonic branch of every flow function here). ``knot``:
+    :func:`_knot`'s (c1, c2), if already computed.
+    """
+    rb = r0 - band
+    c1, c2 = _knot(f, r0, band) if knot is None else knot
     d = _soft_positive(r0 - r, width)
     quad = c1 * d + c2 * d**2
     return jnp.where(r <= rb, f(jnp.minimum(r, rb)), quad)
@@ -116,12 +125,29 @@ class AbstractFlowFunction(eqx.Module):
     @abc.abstractmethod
     def psi(self, p_u: ArrayLike, p_d: ArrayLike, b: ArrayLike, a: ArrayLike,
             beta: ArrayLike) -> Array:
-        """Flow function (dimensionless, >= 0) for p_u >= p_d."""
+        """Flow function (dimensionless, >= 0) for p_u >= p_d. A model with :meth:`knots`
+        takes them as ``psi(..., knots=...)``."""
+
+    def knots(self, b: ArrayLike, a: ArrayLike, beta: ArrayLike) -> Array:
+        """What :meth:`psi` computes from an orifice's table parameters alone (shape (..., n);
+        here n = 0, none), so that a simulation computes it once per held command instead of
+        at every evaluation of the rates (:meth:`kneeid.Valve.path_parameters`)."""
+        return jnp.zeros(jnp.shape(b) + (0,))
 
 
-def _ellipse_psi(r, b, a, beta, band, width):
-    """psi_choked * (1 - ((r - b)/(a - b))^2)^beta for b < r <= a, psi_choked for r <= b and
-    0 for r > a: Eq 4.19 with the square restored (errata item 1), regularised near ``a``."""
+def _ellipse_raw(b, a, beta):
+    """psi_choked * (1 - ((r - b)/(a - b))^2)^beta for r > b, psi_choked below: Eq 4.19 with the
+    square restored (errata item 1), before the regularisation near ``a``."""
+    def raw(rr):
+        s = jnp.maximum(rr - b, 0.0) / (a - b)
+        return PSI_CHOKED * (1.0 - s**2) ** beta
+
+    return raw
+
+
+def _ellipse_knots(b, a, beta, band) -> Array:
+    """What :func:`_ellipse_psi` computes from the table parameters alone, (..., 4): the
+    zero-flow ratio a (clipped), the laminar band and the band's quadratic (c1, c2)."""
     b = jnp.asarray(b, dtype=float)
     # a lies in (b, 1]: a > 1 would give flow at equal pressures. Clipped in value with the
     # gradient passed straight through, so that at a = 1 (most tables' large openings) the
@@ -129,12 +155,19 @@ def _ellipse_psi(r, b, a, beta, band, width):
     a = jnp.asarray(a, dtype=float)
     a = a + jax.lax.stop_gradient(jnp.clip(a, b + 1e-4, 1.0) - a)
     band = jnp.minimum(band, 0.25 * (a - b))
+    c1, c2 = _knot(_ellipse_raw(b, a, beta), a, band)
+    return jnp.stack(jnp.broadcast_arrays(a, band, c1, c2), axis=-1)
 
-    def raw(rr):
-        s = jnp.maximum(rr - b, 0.0) / (a - b)
-        return PSI_CHOKED * (1.0 - s**2) ** beta
 
-    return _regularised(raw, jnp.asarray(r, dtype=float), a, band, width)
+def _ellipse_psi(r, b, a, beta, band, width, knots=None):
+    """psi_choked * (1 - ((r - b)/(a - b))^2)^beta for b < r <= a, psi_choked for r <= b and
+    0 for r > a: Eq 4.19 with the square restored (errata item 1), regularised near ``a``.
+    ``knots``: :func:`_ellipse_knots` of the same parameters, if already computed."""
+    b = jnp.asarray(b, dtype=float)
+    knots = _ellipse_knots(b, a, beta, band) if knots is None else knots
+    a, band = knots[..., 0], knots[..., 1]
+    return _regularised(_ellipse_raw(b, a, beta), jnp.asarray(r, dtype=float), a, band, width,
+                        (knots[..., 2], knots[..., 3]))
 
 
 class TheoreticalFlow(AbstractFlowFunction):
@@ -168,9 +201,13 @@ class ISO1989Flow(AbstractFlowFunction):
     name: ClassVar[str] = "iso1989"
     table_parameters: ClassVar[tuple[str, ...]] = ("A_eff", "b")
 
-    def psi(self, p_u, p_d, b, a=None, beta=None):
+    def knots(self, b, a=None, beta=None):
+        b = jnp.asarray(b, dtype=float)
+        return _ellipse_knots(b, jnp.ones_like(b), 0.5, self.laminar_band)
+
+    def psi(self, p_u, p_d, b, a=None, beta=None, knots=None):
         r = jnp.asarray(p_d, dtype=float) / jnp.asarray(p_u, dtype=float)
-        return _ellipse_psi(r, b, jnp.ones_like(r), 0.5, self.laminar_band, self.cutoff_width)
+        return _ellipse_psi(r, b, jnp.ones_like(r), 0.5, self.laminar_band, self.cutoff_width, knots)
 
 
 class ExtendedFlow(AbstractFlowFunction):
@@ -180,9 +217,12 @@ class ExtendedFlow(AbstractFlowFunction):
 
     name: ClassVar[str] = "extended"
 
-    def psi(self, p_u, p_d, b, a, beta):
+    def knots(self, b, a, beta):
+        return _ellipse_knots(b, a, beta, self.laminar_band)
+
+    def psi(self, p_u, p_d, b, a, beta, knots=None):
         r = jnp.asarray(p_d, dtype=float) / jnp.asarray(p_u, dtype=float)
-        return _ellipse_psi(r, b, a, beta, self.laminar_band, self.cutoff_width)
+        return _ellipse_psi(r, b, a, beta, self.laminar_band, self.cutoff_width, knots)
 
 
 class ISO2013Flow(AbstractFlowFunction):
@@ -204,22 +244,27 @@ class ISO2013Flow(AbstractFlowFunction):
     name: ClassVar[str] = "iso2013"
     table_parameters: ClassVar[tuple[str, ...]] = ("A_eff", "b", "beta")
 
-    def psi(self, p_u, p_d, b, a=None, beta=0.5):
+    def knots(self, b, a=None, beta=0.5):
+        b = jnp.asarray(b, dtype=float)
+        return _ellipse_knots(b, jnp.ones_like(b), beta, self.laminar_band)
+
+    def psi(self, p_u, p_d, b, a=None, beta=0.5, knots=None):
         p_u = jnp.asarray(p_u, dtype=float)
         p_1 = jnp.maximum(p_u - self.cracking_pressure, 1.0)
         r = jnp.asarray(p_d, dtype=float) / p_1
-        core = _ellipse_psi(r, b, jnp.ones_like(r), beta, self.laminar_band, self.cutoff_width)
+        core = _ellipse_psi(r, b, jnp.ones_like(r), beta, self.laminar_band, self.cutoff_width, knots)
         return (p_1 / p_u) * core
 
 
 def orifice_mass_flow(flow: AbstractFlowFunction, cd: AbstractDischargeCoefficient,
                       area: ArrayLike, p_1: ArrayLike, p_2: ArrayLike, b: ArrayLike = P_CR,
                       a: ArrayLike = 1.0, beta: ArrayLike = 0.5,
-                      temperature: ArrayLike = T_REF) -> Array:
+                      temperature: ArrayLike = T_REF, knots: Array | None = None) -> Array:
     """Signed mass flow (kg/s) from node 1 to node 2 through an orifice, Eq 4.13.
 
     ``area`` is the effective area A_eff (m^2), pressures absolute (Pa), ``temperature`` the
-    upstream gas temperature (K). Positive when air flows from 1 to 2.
+    upstream gas temperature (K). Positive when air flows from 1 to 2. ``knots``:
+    ``flow.knots(b, a, beta)``, if already computed (None or empty: computed here).
     """
     p_1 = jnp.asarray(p_1, dtype=float)
     p_2 = jnp.asarray(p_2, dtype=float)
@@ -227,7 +272,11 @@ def orifice_mass_flow(flow: AbstractFlowFunction, cd: AbstractDischargeCoefficie
     p_u = jnp.where(forward, p_1, p_2)
     p_d = jnp.where(forward, p_2, p_1)
     r = p_d / p_u
-    m = area * cd(r) * flow.psi(p_u, p_d, b, a, beta) * p_u * jnp.sqrt(2.0 / (R_AIR * temperature))
+    if knots is None or knots.shape[-1] == 0:
+        psi = flow.psi(p_u, p_d, b, a, beta)
+    else:
+        psi = flow.psi(p_u, p_d, b, a, beta, knots=knots)
+    m = area * cd(r) * psi * p_u * jnp.sqrt(2.0 / (R_AIR * temperature))
     return jnp.where(forward, m, -m)
 
 

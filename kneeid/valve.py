@@ -118,18 +118,26 @@ class Valve(eqx.Module):
         return self._orifice(table.at(self._table_command(u), self.u_grid), p_up, p_down)
 
     def _orifice(self, params, p_up, p_down) -> Array:
-        area, b, a, beta = params
-        return orifice_mass_flow(self.flow, self.cd, area, p_up, p_down, b, a, beta)
+        """Flow of one path from its parameters: (A_eff, b, a, beta), or a row of
+        :meth:`path_parameters` (with the flow function's knots after them)."""
+        area, b, a, beta = params[0], params[1], params[2], params[3]
+        knots = params[4:] if not isinstance(params, tuple) and params.shape[0] > 4 else None
+        return orifice_mass_flow(self.flow, self.cd, area, p_up, p_down, b, a, beta, knots=knots)
 
-    def path_parameters(self, u: ArrayLike) -> Array:
+    def path_parameters(self, u: ArrayLike, knots: bool = False) -> Array:
         """Table parameters (A_eff, b, a, beta) of the four paths (A inlet, A exhaust, B inlet,
-        B exhaust) at command ``u`` (V): shape (..., 4, 4) for ``u`` of shape (...)."""
+        B exhaust) at command ``u`` (V): shape (..., 4, 4) for ``u`` of shape (...). With
+        ``knots``, each path's row goes on with the flow function's constants of those
+        parameters (:meth:`AbstractFlowFunction.knots`): (..., 4, 4 + n)."""
         u = jnp.asarray(u, dtype=float)
         if u.ndim:
-            return jax.vmap(self.path_parameters)(u)
+            return jax.vmap(lambda uu: self.path_parameters(uu, knots))(u)
         tabs = jnp.stack([jnp.stack([t.A_eff, t.b, t.a, t.beta]) for t in
                           (self.A_inlet, self.A_exhaust, self.B_inlet, self.B_exhaust)])
-        return interp_c1(self._table_command(u), self.u_grid, tabs)  # (path, column)
+        out = interp_c1(self._table_command(u), self.u_grid, tabs)  # (path, column)
+        if knots:
+            out = jnp.concatenate([out, self.flow.knots(out[:, 1], out[:, 2], out[:, 3])], axis=-1)
+        return out
 
     def channel_flows(self, channel: ArrayLike, u: ArrayLike, p_supply: ArrayLike,
                       p_chamber: ArrayLike, p_atm: ArrayLike = P_ATM, params: Array | None = None

@@ -233,7 +233,7 @@ def test_valve_tables_read_once_per_hold_give_the_same_rates(circuit, configurat
     inp = square_inputs([7.3, 4.1, 5.02, 2.6], [0.25, 0.25, 0.25, 0.25], channel=1 if configuration == "vessel" else 0,
                         volume=4e-4, initial=[4e5, 2e5, 0.01, 0.02])
     aux = circuit.prepare(inp)
-    assert aux["_valve"].shape == (inp.u_hold.shape[0], 4, 4)
+    assert aux["_valve"].shape == (inp.u_hold.shape[0], 4, 8)  # A_eff, b, a, beta and the extended flow's 4 knots
     y = circuit.initial_state(configuration, inp)
     for t in (0.0, 0.137, 0.25, 0.5 + 1e-9, 0.91):
         np.testing.assert_allclose(circuit.rates(configuration, t, y, inp, aux), circuit.rates(configuration, t, y, inp),
@@ -273,6 +273,59 @@ def test_hold_jump_clipping_takes_diffrax_s_steps(circuit):
     assert ours[1:] == theirs[1:]
     assert ours[1] > 60  # the 60 hold steps are all stepped to
     np.testing.assert_array_equal(np.asarray(ours[0]), np.asarray(theirs[0]))
+
+
+def test_uniform_grids_index_and_interpolate_as_the_binary_search():
+    """make_inputs marks grids within a quarter step of uniform; their hold and sample indices
+    come from one division corrected by one knot each way (circuit._grid_index), which must
+    give searchsorted's index and jnp.interp's numbers exactly: on a jittered grid, at and
+    between knots, before and after its ends, on the repeated last times of a padded batch
+    member, in the rates to the last bit, and through a solve."""
+    import dataclasses
+
+    from kneeid.batch import stack
+    from kneeid.circuit import _grid_index, _interp, _uniform_step
+
+    rng = np.random.default_rng(3)
+    h = 1e-3
+    xp = np.arange(400) * h + rng.uniform(-0.1, 0.1, 400) * h
+    assert _uniform_step(xp) == pytest.approx(h, rel=1e-3)
+    fp = np.sin(xp * 40.0) * 1e5 + 7e5
+    x = np.concatenate([xp, xp + 1e-12, xp - 1e-12, rng.uniform(-0.01, 0.41, 500), [-1.0, 9.0]])
+    step = _uniform_step(xp)
+    fast = jax.vmap(lambda xx: _grid_index(jnp.asarray(xp), xx, step))(x)
+    np.testing.assert_array_equal(np.asarray(fast), np.maximum(np.searchsorted(xp, x, side="right") - 1, 0))
+    np.testing.assert_array_equal(np.asarray(jax.vmap(lambda xx: _interp(xx, jnp.asarray(xp), jnp.asarray(fp), step))(x)),
+                                  np.asarray(jnp.interp(jnp.asarray(x), jnp.asarray(xp), jnp.asarray(fp))))
+    # Beyond a quarter step off uniform, or uneven steps: the binary search.
+    assert _uniform_step(np.arange(10) * h + np.r_[0, 0, 0, 0.3 * h, 0, 0, 0, 0, 0, 0]) is None
+    assert _uniform_step(np.r_[0.0, 1.0, 3.0]) is None
+    assert not make_inputs(np.r_[0.0, 1e-3, 3e-3], [5.0], [0.0]).uniform
+    # A batch member padded by repeating its last time, held beyond its end.
+    short = square_inputs([7.0, 3.0], [0.2, 0.1])
+    short = eqx.tree_at(lambda i: i.p_supply, short, 7e5 + 1e4 * jnp.sin(50.0 * short.t))
+    long = square_inputs([7.0, 3.0], [0.2, 0.25])
+    batch, _ = stack([short, long], hold_time=True)
+    first = jax.tree_util.tree_map(lambda a: a[0], batch)
+    assert first.uniform
+    slow = dataclasses.replace(first, uniform=False)
+    for t in (0.0, 0.1, 0.1 + 5e-4, short.t[-1], 0.2999, 0.35):
+        assert first.supply(t) == slow.supply(t) == jnp.interp(t, short.t, short.p_supply)
+        assert first.hold_index(t) == slow.hold_index(t)
+    inp = square_inputs([7.0, 3.0, 6.0], [0.2, 0.25, 0.15], initial=[3e5, 3e5, 0.08], delay=1.3e-3)
+    assert inp.uniform
+    from kneeid import thesis_circuit
+
+    c = thesis_circuit()
+    slow = dataclasses.replace(inp, uniform=False)
+    aux = c.prepare(inp)
+    y = c.initial_state("cylinder_free", inp)
+    for t in (0.0, 0.2, 0.2 + 1.3e-3, 0.3337, 0.6 - 1e-4):
+        np.testing.assert_array_equal(np.asarray(c.rates("cylinder_free", t, y, inp, aux)),
+                                      np.asarray(c.rates("cylinder_free", t, y, slow, aux)))
+    # Whole solves agree to the solver's tolerance (the two programs round differently).
+    np.testing.assert_allclose(np.asarray(c.simulate("cylinder_free", inp).signals["x"]),
+                               np.asarray(c.simulate("cylinder_free", slow).signals["x"]), rtol=0, atol=3e-7)
 
 
 def test_hold_times_must_increase():

@@ -164,3 +164,31 @@ def test_flow_gradients_match_finite_differences(flow, name, r, b, a, beta, h):
         else:
             fd = float(central_difference(lambda s: m(theta + s * e), 0.0, h))
         assert abs(g[i] - fd) <= 1e-3 * max(abs(fd), g_scale), (name, i, g[i], fd)
+
+
+@pytest.mark.parametrize("flow", FLOWS, ids=lambda f: f.name)
+def test_knots_computed_once_give_the_same_flow_and_gradients(flow):
+    """A simulation computes the flow function's table-only constants (knots) once per held
+    command; the flow and its gradients in the table parameters and pressures must be those
+    computed at each call, across the choked, subsonic, laminar-band and cut-off regions (a
+    broken knot moves the laminar band, where r is within 1e-3 of a)."""
+    b, a, beta = 0.31, 0.985, 0.42
+    ratios = np.array([0.2, 0.31, 0.6, 0.9, 0.9842, 0.9845, 0.9849, 0.99, 0.9993, 0.99995, 1.0])
+    p_u = 6e5
+
+    def m(params, r, knots):
+        area, bb, aa, bt = params
+        if knots == "once":
+            kn = flow.knots(bb, aa, bt)
+            return orifice_mass_flow(flow, CD, area, p_u, r * p_u, bb, aa, bt, knots=kn)
+        return orifice_mass_flow(flow, CD, area, p_u, r * p_u, bb, aa, bt)
+
+    params = (jnp.asarray(2e-5), jnp.asarray(b), jnp.asarray(a), jnp.asarray(beta))
+    for r in ratios:
+        each, once = m(params, r, "each"), m(params, r, "once")
+        np.testing.assert_allclose(float(once), float(each), rtol=1e-14, atol=1e-20)
+        g_each = jax.grad(m, argnums=(0, 1))(params, jnp.asarray(r), "each")
+        g_once = jax.grad(m, argnums=(0, 1))(params, jnp.asarray(r), "once")
+        for ge, go in zip(jax.tree_util.tree_leaves(g_each), jax.tree_util.tree_leaves(g_once)):
+            np.testing.assert_allclose(float(go), float(ge), rtol=1e-12, atol=1e-22)
+    assert flow.knots(b, a, beta).shape == ((0,) if flow.name == "theoretical" else (4,))

@@ -753,26 +753,31 @@ def test_heldout_prediction_refits_what_the_fitted_tests_leave_undetermined():
     assert rise == pytest.approx(q * p_plus / (q + p_h), rel=0.08)
 
 
-def test_leave_one_test_out_prediction_matches_the_refit_without_the_test():
+def test_leave_one_test_out_prediction_matches_the_refit_without_the_test(monkeypatch):
     """The approximate leave-one-test-out loss of a fitted test (one Newton step from the fit
     to all tests with the test's own information removed, then the test's predictive fit) is
     the loss of the exact procedure: re-fit the other tests, predict the test with their
     posterior as prior (:meth:`_Fitter.heldout_loss`). Four vessel tests (A charging at 6.8 to
     7.4 V); the 7.2 V test is the only one that visits its table node, which it then
     re-estimates itself. The two losses come from different solves (the sensitivity solve's
-    and the plain one, in other batches of windows: their error control takes other steps,
-    0.2 to 0.45 per test here), so they agree to that; the prediction with the parameters
-    held at the others' fit is off by 2 to 3. Measured: approximate - exact 0.17, 0.04, 0.08,
-    0.03 for the four tests; approximate - own fitted loss 0.5 to 1.6. Since a rise of the
-    plain loss is a stall (fit._stop_after_step), the re-fits wander at that noise floor
-    instead of stopping at the first rise: approximate - exact -0.38 (7.2 V) and 0.05 (7.4 V)
-    on this suite's CPU setup, 0.09 and -0.07 on one device without whole-loop compilation."""
+    and the plain one, in other batches of windows: their error control takes other steps),
+    and the re-fits wander at that noise floor (a rise of the plain loss is a stall,
+    fit._stop_after_step), so the solves here are at 1e-8: approximate - exact -0.03 (7.2 V)
+    and -0.02 (7.4 V), against -0.38 to 0.64 at the fits' 1e-6; the prediction with the
+    parameters held at the others' fit is off by 2 to 3; approximate - own fitted loss 1.1
+    to 1.6."""
     from kneeid import thesis_circuit
     from kneeid.diagnose import _Fitter, _problem, _theta_at, loo_losses, posterior_precision
     from kneeid.fit import _sigmas
     from kneeid.protocols import orifice_protocols
     from kneeid.rig import VirtualRig
 
+    import kneeid.diagnose as kd
+    from kneeid import SolverSettings
+
+    # At the fits' 1e-6 the two solves disagree by up to ~0.6 per test (-0.38 and 0.64 seen
+    # for 7.2 V as the solver's arithmetic changed); at 1e-8, by 0.03, for the same run time.
+    monkeypatch.setattr(kd, "FIT_SETTINGS", SolverSettings(rtol=1e-8, atol=1e-8, adjoint="forward"))
     ids = ["orifice_A_charge_6p8", "orifice_A_charge_7p0", "orifice_A_charge_7p2", "orifice_A_charge_7p4"]
     rec = VirtualRig(seed=11).record([p for p in orifice_protocols() if p.test_id in ids], output_rate_hz=200.0)
     prob = _problem(thesis_circuit(), [])
@@ -788,7 +793,7 @@ def test_leave_one_test_out_prediction_matches_the_refit_without_the_test():
         fh = _Fitter(prob, rec, [i], sig, 1.0, pin_globals=True)
         exact = fh.heldout_loss(tho, prior=posterior_precision(others, (), tho, sto), steps=10)
         assert loo[i] - own[i] > 0.3
-        assert loo[i] == pytest.approx(exact, abs=0.45)
+        assert loo[i] == pytest.approx(exact, abs=0.15)
         assert fh.heldout_loss(tho) - exact > 1.0
 
 

@@ -94,9 +94,10 @@ def stack(inputs: list[TestInputs], hold_time: bool = False) -> tuple[TestInputs
     n = max(int(i.t.shape[0]) for i in inputs)
     k = max(int(i.u_hold.shape[0]) for i in inputs)
     padded, masks = [], []
+    uniform = all(i.uniform for i in inputs)  # a static field: one value for the batch
     for i in inputs:
         m = int(i.t.shape[0])
-        fields = {"uniform": all(j.uniform for j in inputs)}
+        fields = {"uniform": uniform}
         for name in TestInputs.__dataclass_fields__:
             if name == "uniform":
                 continue

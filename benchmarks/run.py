@@ -576,12 +576,17 @@ def markdown(rep):
     if rep.get("dates"):
         devs = rep.get("section_devices", {})
         whole = {k for k, f in rep.get("section_xla_flags", {}).items() if "small_while_loop" in f}
+        cores = rep.get("section_cores", {})
         notes = {k: ([f"{devs[k]} CPU devices"] if k in devs else []) + ["whole loops" if k in whole else "kernel sequence"]
+                 + ([f"pinned to core {cores[k][0]}" if len(cores[k]) == 1 else f"{len(cores[k])} cores"] if k in cores else [])
                  for k in rep["dates"]}
         L += ["Sections measured: " + ", ".join(f"{k} {v} ({', '.join(notes[k])})" for k, v in rep["dates"].items()) + ".", "",
-              "The rtf and batching sections are meant for one device (`XLA_FLAGS=--xla_force_host_platform_device_count=1 "
-              "python benchmarks/run.py --only rtf batching`): with two host devices configured the same single-device "
-              "calls ran ~30 % slower here (vessel RTF 108 against 153).", ""]
+              "The rtf and batching sections are meant for one device on one core (`XLA_FLAGS=--xla_force_host_platform_device_count=1 "
+              "python benchmarks/run.py --only rtf batching --pin-core 0`): with two host devices configured the same single-device "
+              "calls ran ~30 % slower here (vessel RTF 108 against 153), and with one device but both cores free XLA's threads "
+              "spread a vmapped solve over both and it runs slower than on one core (64 vessel tests in one vmapped call: 0.193 s "
+              "unpinned on 2026-12-24 11:13 against 0.059 s pinned at 13:18; the same script run both ways in turn, 0.100 s "
+              "against 0.056 s).", ""]
     if "scipy" in rep:
         s = rep["scipy"]
         sp = f"{s['speedup']:.1f}x" if s["speedup"] else f">= {s['speedup_lower_bound']:.1f}x (SciPy never reached kneeid's loss)"
@@ -683,7 +688,17 @@ def main():
     ap.add_argument("--quick", action="store_true", help="smaller problems (for a smoke test)")
     ap.add_argument("--scipy-budget", type=float, default=1200.0, help="seconds the SciPy reference may run")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    ap.add_argument("--pin-core", type=int, default=None, metavar="K",
+                    help="run on CPU core K alone (the targets' 'one CPU core'): with one host device but "
+                         "two cores free, XLA's threads spread a vmapped solve over both, at a cost")
     a = ap.parse_args()
+    if a.pin_core is not None:
+        # Before JAX starts its backend: the threads it creates inherit the main thread's cores.
+        from jax._src import xla_bridge
+
+        if xla_bridge.backends_are_initialized():
+            raise RuntimeError("--pin-core: JAX's backend started before the cores could be set")
+        os.sched_setaffinity(0, {a.pin_core})
     import platform
 
     out = Path(a.out)
@@ -700,6 +715,7 @@ def main():
         rep.setdefault("dates", {})[k] = time.strftime("%Y-%m-%d %H:%M")
         rep.setdefault("section_devices", {})[k] = jax.local_device_count()
         rep.setdefault("section_xla_flags", {})[k] = os.environ.get("XLA_FLAGS", "")
+        rep.setdefault("section_cores", {})[k] = sorted(os.sched_getaffinity(0))
         print(json.dumps(rep[k], indent=1), flush=True)
         out.mkdir(parents=True, exist_ok=True)  # written after every section: partial results are kept
         for name, text in (("report.json", json.dumps(rep, indent=1)), ("report.md", markdown(rep))):

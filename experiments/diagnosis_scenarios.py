@@ -101,6 +101,14 @@ HELDBACK = [
     ("hb_position_dependent_friction", {"position_dependent_friction": {"bump": 0.043, "slope": 0.011}}, 915),
     ("hb_presliding", {"presliding": {"k_N_m": [3.3e5, 1.25e5, 4.2e4]}}, 916),
     ("hb_valve_leakage_small", {"valve_leakage": {"G_kg_s_Pa": 5.7e-12}}, 918),
+    # Added in session 44, before any run of them: seeds no run had used, two more clean rigs
+    # (the held-back set had one null), and magnitudes between the dev and held-back ones'.
+    ("hb2_null_a", {}, 941),
+    ("hb2_null_b", {}, 942),
+    ("hb2_frictional_lag", {"frictional_lag": {"tau_s": 0.01}}, 943),
+    ("hb2_pressure_dependent_friction", {"pressure_dependent_friction": {"kappa": 0.1}}, 944),
+    ("hb2_valve_null_offset", {"valve_null_offset": {"offset_V": 0.004}}, 945),
+    ("hb2_sensor_delay", {"sensor_delay": {"signal": "p_A", "delay_s": 0.002}}, 946),
 ]
 
 

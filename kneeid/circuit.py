@@ -417,7 +417,7 @@ class Circuit(eqx.Module):
         for e in effects:
             for ld, m in e.extra_flows(ctx).items():
                 if ld in extra:
-                    extra[ld].append(m)
+                    extra[ld].extend(m if isinstance(m, tuple) else (m,))
         dps = []
         for ld in loads:
             m_in, m_ex = flows[ld]

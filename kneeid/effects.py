@@ -111,7 +111,10 @@ class AbstractEffect(eqx.Module):
         return p
 
     def extra_flows(self, ctx) -> dict:
-        """Mass flows (kg/s) added to each load, by load name."""
+        """Mass flows (kg/s, signed, into the load) added to each load, by load name: one flow
+        or a tuple of them. Flows through different paths are given apart, so that each is
+        weighted by the polytropic exponent of its own direction (Eq 4.4: alpha_in charging,
+        alpha_ex discharging), as the valve's inflow and exhaust flow are."""
         return {}
 
     def flow_into_load(self, load, parts, z, ctx):
@@ -504,7 +507,12 @@ class ValveNullOffset(AbstractEffect):
 
 class ValveLeakage(AbstractEffect):
     """Laminar leakage across the spool lands at every command: G (kg/(s Pa)) times the
-    pressure difference, inlet -> load and load -> atmosphere."""
+    pressure difference, inlet -> load across the inlet land and load -> atmosphere across the
+    exhaust land. Two flows, in opposite directions: the load charges through one (alpha_in
+    of Eq 4.4) and discharges through the other (alpha_ex), as through the valve's own paths;
+        their net as one flow would take one exponent for both and move the pressure at which
+    they balance: (alpha_in p_in + alpha_ex P_a) / (alpha_in + alpha_ex), 4.51 bar for Table
+    I.1's 1.4 and 1.0 and a 7 bar inlet, against (p_in + P_a) / 2 = 4.01 bar."""
 
     G_kg_s_Pa: Array = eqx.field(converter=jnp.asarray, default=0.0)
     name: ClassVar[str] = "valve_leakage"
@@ -515,7 +523,7 @@ class ValveLeakage(AbstractEffect):
     regimes: ClassVar[tuple] = ("small opening", "rest")
 
     def extra_flows(self, ctx):
-        return {ld: self.G_kg_s_Pa * ((ctx["p_in"] - ctx[f"p_{ld}"]) - (ctx[f"p_{ld}"] - P_ATM))
+        return {ld: (self.G_kg_s_Pa * (ctx["p_in"] - ctx[f"p_{ld}"]), -self.G_kg_s_Pa * (ctx[f"p_{ld}"] - P_ATM))
                 for ld in ctx["loads"]}
 
 
@@ -534,7 +542,7 @@ class PistonLeakage(AbstractEffect):
 
     def extra_flows(self, ctx):
         m_ab = self.G_AB_kg_s_Pa * (ctx["p_A"] - ctx["p_B"])
-        return {"A": -m_ab, "B": m_ab - self.G_rod_kg_s_Pa * (ctx["p_B"] - P_ATM)}
+        return {"A": -m_ab, "B": (m_ab, -self.G_rod_kg_s_Pa * (ctx["p_B"] - P_ATM))}
 
 
 def _lag_time_constant(tau):

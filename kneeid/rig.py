@@ -259,12 +259,14 @@ class VirtualRig:
             else:
                 v_a, v_b, dv_a, dv_b = geo.volumes(xpos, vel)
                 volumes = {"A": (v_a, dv_a), "B": (v_b, dv_b)}
-            extra_in = {ld: 0.0 for ld in loads}
+            # Flows into each load besides the valve's, each path apart (Eq 4.4's exponent, or
+            # the enthalpy it carries, by its own direction).
+            extra_in = {ld: [] for ld in loads}
             if has("piston_leakage") and not vessel:
                 pl = P["piston_leakage"]
                 m_ab = pl["G_AB_kg_s_Pa"] * (y["p_A"] - y["p_B"]) * 1e5
-                extra_in["A"] = extra_in["A"] - m_ab
-                extra_in["B"] = extra_in["B"] + m_ab - pl["G_rod_kg_s_Pa"] * (y["p_B"] * 1e5 - P_ATM)
+                extra_in["A"].append(-m_ab)
+                extra_in["B"] += [m_ab, -pl["G_rod_kg_s_Pa"] * (y["p_B"] * 1e5 - P_ATM)]
             for ld in loads:
                 m_in, m_ex, p_port = port_flows[ld]
                 p = y[f"p_{ld}"] * 1e5
@@ -275,9 +277,9 @@ class VirtualRig:
                     a_t = jnp.pi * tb["inner_diameter_m"] ** 2 / 4 * 0.35
                     m_t = restriction(p_port, p, a_t)
                     d[f"pt_{ld}"] = chamber_pressure_rate(heat, p_port, v_t, 0.0, jnp.stack([m_in, -m_ex, -m_t])) / 1e5
-                    flows = jnp.stack([m_t, jnp.asarray(extra_in[ld], dtype=float)])
+                    flows = jnp.stack([m_t] + [jnp.asarray(m, dtype=float) for m in extra_in[ld]])
                 else:
-                    flows = jnp.stack([m_in, -m_ex, jnp.asarray(extra_in[ld], dtype=float)])
+                    flows = jnp.stack([m_in, -m_ex] + [jnp.asarray(m, dtype=float) for m in extra_in[ld]])
                 if has("heat_transfer"):
                     temp = y[f"T_{ld}"] * 100.0
                     mass = p * vol / (R_AIR * temp)

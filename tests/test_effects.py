@@ -93,12 +93,44 @@ def test_valve_leakage_fills_a_closed_vessel():
     inp = make_inputs(t, [5.0, 5.0], [0.0, 1.0], np.full(t.shape, 7e5), channel=0, volume=4e-4, initial=[P_ATM, P_ATM, 0.0])
     g = 1e-11
     p = np.asarray(_with(c, make_effect("valve_leakage", {"G_kg_s_Pa": g})).simulate("vessel", inp).signals["p_vessel"])
-    # Laminar leak in and out, G (p_s - p) - G (p - P_atm): the vessel relaxes to the mean
-    # of supply and atmosphere with time constant V / (2 G alpha R T) (alpha_in at first).
+    # Laminar leak in, G (p_s - p), and out, G (p - P_atm): from atmosphere only the first
+    # flows, charging the vessel at alpha_in (Eq 4.4).
     assert p[-1] > P_ATM + 1e3 and p[-1] < 0.5 * (7e5 + P_ATM)
     rate0 = (p[1] - p[0]) / 0.01
     expect = 1.4 * 287.0 * 293.15 / 4e-4 * g * (7e5 - P_ATM)
     assert abs(rate0 / expect - 1) < 0.05
+    # Each leak keeps the exponent of its own direction (alpha_in 1.4 in, alpha_ex 1.0 out), so
+    # the vessel settles where alpha_in (p_s - p) = alpha_ex (p - P_atm), 4.51 bar, not at the
+    # 4.01 bar mean a net flow with one exponent gives. G 1e-9: time constant ~2 s.
+    t = np.arange(0.0, 15.0, 0.01)
+    inp = make_inputs(t, [5.0, 5.0], [0.0, 1.0], np.full(t.shape, 7e5), channel=0, volume=4e-4, initial=[P_ATM, P_ATM, 0.0])
+    p = np.asarray(_with(c, make_effect("valve_leakage", {"G_kg_s_Pa": 1e-9})).simulate("vessel", inp).signals["p_vessel"])
+    balance = (1.4 * 7e5 + 1.0 * P_ATM) / 2.4
+    assert abs(p[-1] / balance - 1) < 1e-3, (p[-1], balance)
+    assert abs(p[-2] - p[-1]) < 1.0  # settled
+
+
+def test_piston_leakage_flows_each_keep_the_exponent_of_their_direction(circuit):
+    """Chamber B gains G_AB (p_A - p_B) from A (alpha_in) and loses G_rod (p_B - P_atm) to
+    atmosphere (alpha_ex): Eq 4.4 per flow, on the rates of a rod held at mid-stroke with the
+    valve closed (both leaks of the order of 1e-5 kg/s, far beyond the exponents' 1e-9 kg/s
+    switch)."""
+    from kneeid import OrificeTable
+
+    closed = OrificeTable.closed()
+    c = eqx.tree_at(lambda c: (c.valve.A_inlet, c.valve.A_exhaust, c.valve.B_inlet, c.valve.B_exhaust),
+                    circuit, (closed,) * 4)
+    g_ab, g_rod = 3e-11, 2e-11
+    c = _with(c, make_effect("piston_leakage", {"G_AB_kg_s_Pa": g_ab, "G_rod_kg_s_Pa": g_rod}))
+    t = np.arange(0.0, 0.1, 0.01)
+    inp = make_inputs(t, [5.0], [0.0], np.full(t.shape, 7e5), x_fixed=0.0)
+    p_a, p_b = 6e5, 4e5
+    rates = np.asarray(c.rates("cylinder_fixed", 0.0, jnp.array([p_a, p_b]), inp))
+    rt = 287.0 * 293.15
+    v_a, v_b, _, _ = c.cylinder.volumes(0.0, 0.0)
+    m_ab, m_rod = g_ab * (p_a - p_b), g_rod * (p_b - P_ATM)
+    np.testing.assert_allclose(rates[0], rt / float(v_a) * (-1.0 * m_ab), rtol=1e-6)
+    np.testing.assert_allclose(rates[1], rt / float(v_b) * (1.4 * m_ab - 1.0 * m_rod), rtol=1e-6)
 
 
 def test_sensor_offsets_shift_the_reported_signals(circuit):

@@ -510,7 +510,7 @@ class ValveLeakage(AbstractEffect):
     pressure difference, inlet -> load across the inlet land and load -> atmosphere across the
     exhaust land. Two flows, in opposite directions: the load charges through one (alpha_in
     of Eq 4.4) and discharges through the other (alpha_ex), as through the valve's own paths;
-        their net as one flow would take one exponent for both and move the pressure at which
+    their net as one flow would take one exponent for both and move the pressure at which
     they balance: (alpha_in p_in + alpha_ex P_a) / (alpha_in + alpha_ex), 4.51 bar for Table
     I.1's 1.4 and 1.0 and a 7 bar inlet, against (p_in + P_a) / 2 = 4.01 bar."""
 

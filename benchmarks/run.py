@@ -40,7 +40,7 @@ use_cpu_cores()  # one host CPU device per core, before JAX starts its backend
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from kneeid import make_inputs, thesis_circuit  # noqa: E402
+from kneeid import FLOAT32_SETTINGS, SolverSettings, make_inputs, simulate_float32, thesis_circuit  # noqa: E402
 from kneeid.batch import inputs_from_test, stack  # noqa: E402
 from kneeid.classic import _psi_extended  # noqa: E402
 from kneeid.fit import Parametrisation, fit, make_windows  # noqa: E402
@@ -368,9 +368,27 @@ def bench_rtf(n_batch=64):
         with _diffrax_jump_clipping():
             f_ref = jax.jit(lambda i, conf=conf: truth.simulate(conf, i))
             f_ref(inp)
-        run_k, run_ref = _timeit_interleaved((lambda: jax.block_until_ready(f(inp).signals),
-                                              lambda: jax.block_until_ready(f_ref(inp).signals)), rounds=25)
+        # Precision: float32 (kneeid.simulate_float32, rtol = atol = 1e-5) against float64 at the
+        # fits' 1e-6 and at float32's 1e-5 (which part is the tolerance, which the precision),
+        # and each one's largest deviation from a float64 solve at rtol = atol = 1e-10.
+        s64_loose = SolverSettings(rtol=FLOAT32_SETTINGS.rtol, atol=FLOAT32_SETTINGS.atol)
+        f_loose = jax.jit(lambda i, conf=conf: truth.simulate(conf, i, s64_loose))
+        exact = truth.simulate(conf, inp, SolverSettings(rtol=1e-10, atol=1e-10, max_steps=1_000_000)).signals
+        sims = {"float64": f(inp), "float64_loose": f_loose(inp), "float32": simulate_float32(truth, conf, inp)}
+        run_k, run_ref, run_loose, run_32 = _timeit_interleaved(
+            (lambda: jax.block_until_ready(f(inp).signals), lambda: jax.block_until_ready(f_ref(inp).signals),
+             lambda: jax.block_until_ready(f_loose(inp).signals),
+             lambda: jax.block_until_ready(simulate_float32(truth, conf, inp).signals)), rounds=25)
         run = run_k
+        precision = {}
+        for label, sim, r, st in (("float64", sims["float64"], run_k, SolverSettings()),
+                                  ("float64_loose", sims["float64_loose"], run_loose, s64_loose),
+                                  ("float32", sims["float32"], run_32, FLOAT32_SETTINGS)):
+            precision[label] = {"rtol": st.rtol, "atol": st.atol, "run_s": r, "real_time_factor": p.duration / r,
+                                "steps": int(sim.num_steps),
+                                "max_abs_error": {k: float(np.max(np.abs(np.asarray(sim.signals[k], np.float64)
+                                                                          - np.asarray(exact[k]))))
+                                                  for k in exact}}
         # Throughput: N variants of the test (command amplitude x U(0.8, 1.2)) in one vmapped
         # call, simulated seconds per wall second.
         rng = np.random.default_rng(0)
@@ -380,10 +398,15 @@ def bench_rtf(n_batch=64):
         batch, _ = stack(variants)
         fb = jax.jit(jax.vmap(lambda i, conf=conf: truth.simulate(conf, i).signals))
         run_b = _timeit(lambda: jax.block_until_ready(fb(batch)), repeats=2)
+        simulate_float32(truth, conf, batch)  # compile
+        run_b32 = _timeit(lambda: jax.block_until_ready(simulate_float32(truth, conf, batch).signals), repeats=2)
+        precision["float32"]["batched_run_s"] = run_b32
+        precision["float32"]["batched_real_time_factor"] = n_batch * p.duration / run_b32
         out[conf] = {"simulated_s": p.duration, "run_s": run, "real_time_factor": p.duration / run,
                      "jump_clipping_speedup": run_ref / run_k, "diffrax_jump_ts_run_s": run_ref,
                      "steps": int(f(inp).num_steps), "batch": n_batch, "batched_run_s": run_b,
-                     "batched_real_time_factor": n_batch * p.duration / run_b, "target": ">= 1000"}
+                     "batched_real_time_factor": n_batch * p.duration / run_b, "precision": precision,
+                     "target": ">= 1000"}
     t = np.arange(0, 10.0, 1e-3)
     inp = make_inputs(t, np.array([5.0]), np.array([0.0]), np.full(t.shape, 7e5), x_drive=0.05 * np.sin(2 * np.pi * 0.5 * t),
                       p_A_drive=np.full(t.shape, 5e5), p_B_drive=np.full(t.shape, P_ATM), piston_area=4.9e-4)
@@ -633,6 +656,20 @@ def markdown(rep):
               "(`kneeid.circuit._HoldJumps`), where diffrax's `jump_ts` compares every step with all of them; "
               "the steps are the same (tests/test_circuit.py), both timed in turn in this run."]
         L.append("")
+        if any("precision" in v for v in rep["rtf"].values()):
+            L += ["### Precision", "",
+                  "Simulation in float32 (`kneeid.simulate_float32`, rtol = atol = 1e-5) against float64 at the fits' "
+                  "tolerance (1e-6) and at float32's (1e-5), timed in turn in this run; the error is each solve's largest "
+                  "deviation from a float64 solve at rtol = atol = 1e-10, per signal (Pa, m, N).", "",
+                  "| configuration | precision | rtol | steps | run (s) | RTF | batched RTF | largest error |",
+                  "|---|---|---|---|---|---|---|---|"]
+            for k, v in rep["rtf"].items():
+                for label, q in v.get("precision", {}).items():
+                    err = ", ".join(f"{s_} {e:.2g}" for s_, e in q["max_abs_error"].items())
+                    b = f"{q['batched_real_time_factor']:.0f}" if "batched_real_time_factor" in q else ""
+                    L.append(f"| {k} | {label.split('_')[0]} | {q['rtol']:g} | {q['steps']} | {q['run_s']:.4f} | "
+                             f"{q['real_time_factor']:.0f} | {b} | {err} |")
+            L.append("")
     if "loops" in rep:
         L += ["## Whole loops against XLA's kernel sequence", "",
               "`kneeid.batch.use_cpu_cores` (every entry point) has XLA's CPU backend compile each while loop, the "

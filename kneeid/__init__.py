@@ -5,8 +5,8 @@ simulated with diffrax. Enable float64 at your entry point for identification:
 ``jax.config.update("jax_enable_x64", True)`` (the CLI does this).
 """
 
-from .circuit import (CONFIGURATIONS, SIGNALS, Circuit, Simulation, SolverSettings, TestInputs,
-                      make_inputs, thesis_circuit)
+from .circuit import (CONFIGURATIONS, FLOAT32_SETTINGS, SIGNALS, Circuit, Simulation, SolverSettings,
+                      TestInputs, make_inputs, simulate_float32, thesis_circuit)
 from .cylinder import (Cylinder, HeatTransfer, Vessel, chamber_pressure_rate, thesis_cylinder,
                        thesis_heat_transfer)
 from .flow import (DISCHARGE_COEFFICIENTS, FLOW_FUNCTIONS, AbstractDischargeCoefficient,

@@ -11,6 +11,7 @@ Every input is an array of :class:`TestInputs`, so tests of one configuration an
 batch with ``jax.vmap``.
 """
 
+import functools
 from typing import NamedTuple
 
 import diffrax
@@ -592,6 +593,46 @@ def _controller(settings: SolverSettings, inputs: TestInputs, norm=None) -> diff
     kw = {} if norm is None else {"norm": norm}
     return _HoldJumps(diffrax.PIDController(rtol=settings.rtol, atol=settings.atol, **kw),
                       jump_ts=inputs.t_hold[1:] + inputs.delay)
+
+
+#: Settings of :func:`simulate_float32`: rtol = atol = 1e-5 on the scaled state. At the fits'
+#: 1e-6 float32's rounding (2^-24 relative per operation) fails steps that float64 accepts:
+#: 3 991 steps against 2 967 for the 5.5 s free-rod sine.
+FLOAT32_SETTINGS = SolverSettings(rtol=1e-5, atol=1e-5)
+
+
+@jax.jit
+def _float32_leaves(tree):
+    # One compiled call for all leaves: cast leaf by leaf, the dispatches cost more than the
+    # solve of a short test.
+    return jax.tree_util.tree_map(lambda a: a.astype(jnp.float32) if eqx.is_inexact_array(a) else a, tree)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 3))
+def _simulate_jit(circuit, configuration, inputs, settings):
+    if inputs.t.ndim == 2:
+        return jax.vmap(lambda i: circuit.simulate(configuration, i, settings))(inputs)
+    return circuit.simulate(configuration, inputs, settings)
+
+
+def simulate_float32(circuit: Circuit, configuration: str, inputs: TestInputs,
+                     settings: SolverSettings = FLOAT32_SETTINGS) -> Simulation:
+    """:meth:`Circuit.simulate` in float32, for simulation where identification's float64 is
+    not needed: the circuit's and the inputs' floating leaves are cast to float32 and the solve
+    runs with JAX's 64-bit types off (``jax.enable_x64(False)``), whatever the caller's setting.
+    ``inputs`` may be one test or a stack of equal-length tests (leading axis, ``jax.vmap``).
+
+    Call it outside ``jit``: it compiles itself, once per configuration and input shape.
+    float32 resolves times to 2^-24 t (0.6 us at 10 s), so keep to tests of minutes, not hours.
+    On the 5.5 s free-rod sine it runs 1.3x faster than float64 at the same tolerance and
+    deviates from a float64 solve at rtol = atol = 1e-10 by under 1 um in x and 2 Pa in the
+    pressures (``benchmarks/run.py --only rtf``), far below the sensors' noise.
+    """
+    if configuration not in CONFIGURATIONS:
+        raise ValueError(f"unknown configuration {configuration!r}; expected one of {CONFIGURATIONS}")
+    circuit, inputs = _float32_leaves((circuit, inputs))
+    with jax.enable_x64(False):
+        return _simulate_jit(circuit, configuration, inputs, settings)
 
 
 def simulate_sensitivities(build, s: Array, configuration: str,

@@ -78,7 +78,7 @@ def cmd_simulate(args):
     import numpy as np
 
     from .batch import inputs_from_test, measured
-    from .circuit import thesis_circuit
+    from .circuit import simulate_float32, thesis_circuit
     from .plots import plot_test
     from .recording import read_recording
 
@@ -91,14 +91,18 @@ def cmd_simulate(args):
     for i, tid in enumerate(ids):
         test = rec.tests[tid]
         t0 = time.time()
-        sim = circuit.simulate(test.configuration, inputs_from_test(test))
+        if args.float32:
+            sim = simulate_float32(circuit, test.configuration, inputs_from_test(test))
+        else:
+            sim = circuit.simulate(test.configuration, inputs_from_test(test))
         wall = time.time() - t0
         rows[tid] = {k: float(np.mean(np.abs(np.asarray(sim.signals[k]) - y))) for k, y in measured(test).items()}
         rows[tid]["seconds"] = wall
         rows[tid]["steps"] = int(sim.num_steps)
+        rows[tid]["precision"] = "float32" if args.float32 else "float64"
         if args.plots:
             plot_test(out / f"{tid}.png", test, {k: np.asarray(v) for k, v in sim.signals.items()})
-        _progress(i + 1, len(ids), f"{tid}: " + ", ".join(f"{k} MAE {v:.4g}" for k, v in rows[tid].items() if k not in ("seconds", "steps")))
+        _progress(i + 1, len(ids), f"{tid}: " + ", ".join(f"{k} MAE {v:.4g}" for k, v in rows[tid].items() if k not in ("seconds", "steps", "precision")))
     (out / "simulate.json").write_text(json.dumps(rows, indent=1))
     print(f"wrote {out / 'simulate.json'}")
 
@@ -172,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--flow-function", default="extended")
     s.add_argument("--discharge", default="constant")
     s.add_argument("--plots", action="store_true")
+    s.add_argument("--float32", action="store_true",
+                   help="simulate in float32 at rtol = atol = 1e-5 (kneeid.simulate_float32): faster, within 1 um and "
+                        "a few Pa of float64 on the free rod; identification always uses float64")
     s.set_defaults(func=cmd_simulate)
 
     f = sub.add_parser("fit", help="identify the circuit's parameters on a recording")

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from kneeid import OrificeTable, SolverSettings, make_inputs
+from kneeid import OrificeTable, SolverSettings, make_inputs, simulate_float32
 from kneeid.gas import P_ATM
 
 
@@ -114,6 +114,28 @@ def test_simulations_batch_with_vmap(circuit):
     for k, i in enumerate(ins):
         single = circuit.simulate("vessel", i).signals["p_vessel"]
         np.testing.assert_allclose(sims.signals["p_vessel"][k], single, rtol=1e-9)
+
+
+def test_float32_simulation_follows_float64_within_the_sensors_resolution(circuit):
+    t = np.arange(0.0, 2.0, 1e-3)
+    th = np.arange(0.0, 2.0, 1e-2)
+    ins = [make_inputs(t, 5.1 + a * np.sin(2 * np.pi * 2.0 * th), th, np.full(t.shape, 7e5),
+                       initial=[4e5, 4.6e5, 0.0]) for a in (0.8, 0.6)]
+    ref = circuit.simulate("cylinder_free", ins[0], SolverSettings(rtol=1e-10, atol=1e-10)).signals
+    sim = simulate_float32(circuit, "cylinder_free", ins[0])
+    assert jax.config.jax_enable_x64  # the caller's setting is restored
+    assert int(sim.result) == 0
+    assert all(v.dtype == jnp.float32 for v in sim.signals.values())
+    assert circuit.cylinder.mass.dtype == jnp.float64  # the caller's circuit is not cast
+    # The free rod sine moves 10 mm here; float32 at FLOAT32_SETTINGS keeps within 1 um, 5 Pa.
+    assert np.ptp(np.asarray(ref["x"])) > 5e-3
+    np.testing.assert_allclose(np.asarray(sim.signals["x"], float), ref["x"], rtol=0, atol=1e-6)
+    for k in ("p_A", "p_B"):
+        np.testing.assert_allclose(np.asarray(sim.signals[k], float), ref[k], rtol=0, atol=5.0)
+    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *ins)
+    sims = simulate_float32(circuit, "cylinder_free", batch)
+    assert sims.signals["x"].shape == (2, t.size)
+    np.testing.assert_allclose(np.asarray(sims.signals["x"][0], float), ref["x"], rtol=0, atol=1e-6)
 
 
 def _sensitivity_problem(circuit, inputs):

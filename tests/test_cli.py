@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import pytest
 
 from kneeid.cli import main
 
@@ -31,6 +32,11 @@ def test_generate_info_simulate(tmp_path):
     assert main(["simulate", str(out), "--out", str(tmp_path / "sim")]) == 0
     res = json.loads((tmp_path / "sim" / "simulate.json").read_text())
     assert res["orifice_A_charge_8p0"]["p_vessel"] < 5e3
+    assert main(["simulate", str(out), "--out", str(tmp_path / "sim32"), "--float32"]) == 0
+    res32 = json.loads((tmp_path / "sim32" / "simulate.json").read_text())["orifice_A_charge_8p0"]
+    assert res32["precision"] == "float32" and res["orifice_A_charge_8p0"]["precision"] == "float64"
+    # The MAE against the recording moves by far less than the sensor's noise (tens of Pa).
+    assert res32["p_vessel"] == pytest.approx(res["orifice_A_charge_8p0"]["p_vessel"], abs=5.0)
 
 
 def test_unknown_effect_is_refused(tmp_path, capsys):

@@ -624,9 +624,12 @@ def simulate_float32(circuit: Circuit, configuration: str, inputs: TestInputs,
 
     Call it outside ``jit``: it compiles itself, once per configuration and input shape.
     float32 resolves times to 2^-24 t (0.6 us at 10 s), so keep to tests of minutes, not hours.
-    On the 5.5 s free-rod sine it runs 1.3x faster than float64 at the same tolerance and
-    deviates from a float64 solve at rtol = atol = 1e-10 by under 1 um in x and 2 Pa in the
-    pressures (``benchmarks/run.py --only rtf``), far below the sensors' noise.
+    On the 5.5 s free-rod sine, one core, it ran 1.17x faster than float64 at the same
+    tolerance and 1.38x faster than at the fits' (1.65x for 64 tests in one call),
+    deviating from a float64 solve at rtol = atol = 1e-10 by under 0.4 um in x and 1.5 Pa in
+    the pressures, far below the sensors' noise (``benchmarks/run.py --only rtf``). A single
+    short vessel or fixed-rod test gains nothing: the cast and the call cost what the
+    precision saves.
     """
     if configuration not in CONFIGURATIONS:
         raise ValueError(f"unknown configuration {configuration!r}; expected one of {CONFIGURATIONS}")

@@ -149,8 +149,11 @@ def bench_scipy(quick=False, budget_s=1200.0):
     tests = SCIPY_TESTS[:2] if quick else SCIPY_TESTS
     truth = thesis_circuit()
     param = Parametrisation(truth, ("valve.A_eff",))
-    # Train exactly the entries the tests can inform; start them all at 0.7 x truth.
-    idx = sorted(set(np.concatenate([param.relevant("vessel", np.unique(inputs_from_test(rec.tests[t]).u_hold))
+    # Train exactly the entries the tests can inform (each test's own channel: an entry of the
+    # other one would cost the reference a simulation per finite-difference column and inform
+    # nothing); start them all at 0.7 x truth.
+    idx = sorted(set(np.concatenate([param.relevant("vessel", np.unique(inputs_from_test(rec.tests[t]).u_hold),
+                                                    channel="AB".index(rec.tests[t].attrs["channel"]))
                                      for t in tests])))
     th_true = np.asarray(param.pack(truth))
     th0 = th_true.copy()
@@ -272,15 +275,18 @@ def bench_gradient():
         r_rev = residual_function(param, truth, batches, sig, SolverSettings(adjoint="recursive"))
         loss = jax.jit(lambda x: 0.5 * jnp.sum(r_rev(x) ** 2))
         vg = jax.jit(jax.value_and_grad(lambda x: 0.5 * jnp.sum(r_rev(x) ** 2)))
-        t_f = _timeit(lambda: jax.block_until_ready(loss(th)))
-        t_g = _timeit(lambda: jax.block_until_ready(vg(th)))
+        # Each pair timed in turn (the median of each over the rounds), so that a drift of the
+        # machine's speed during the section moves both alike: timed one after the other, the
+        # free rod's sensitivity ratio read 4.6x and 6.8x ten minutes apart.
+        t_f, t_g = _timeit_interleaved((lambda: jax.block_until_ready(loss(th)),
+                                        lambda: jax.block_until_ready(vg(th))), rounds=5)
         # What kneeid's fits use: each window's Jacobian block over the parameters it depends
         # on, from the forward sensitivity equations (SparseLM.normal_equations: loss, gradient
         # J^T r and Gauss-Newton matrix J^T J), against the same object's loss alone.
         lm = SparseLM(param, truth, batches, sig, FIT_SETTINGS, window_states=False, table_prior=None, huber=None)
-        t_lf = _timeit(lambda: lm.loss(th))
-        t_ne = _timeit(lambda: lm.normal_equations(th))
-        out[label] = {"parameters": int(th.shape[0]), "loss_s": t_f, "value_and_grad_s": t_g, "ratio": t_g / t_f,
+        t_lf, t_ne = _timeit_interleaved((lambda: lm.loss(th), lambda: lm.normal_equations(th)), rounds=11)
+        cols = [int(np.sum(row < lm.P)) for b in lm.batches for row in np.asarray(b.index)]
+        out[label] = {"parameters": int(th.shape[0]), "window_columns": [min(cols), max(cols)], "loss_s": t_f, "value_and_grad_s": t_g, "ratio": t_g / t_f,
                       "sensitivity_loss_s": t_lf, "sensitivity_value_grad_gn_s": t_ne, "sensitivity_ratio": t_ne / t_lf,
                       "target": "<= 5x"}
     return out
@@ -625,13 +631,15 @@ def markdown(rep):
         L += ["## Value-and-gradient over loss", "",
               "Reverse mode: `jax.value_and_grad` through diffrax (RecursiveCheckpointAdjoint) over the jitted loss. "
               "Sensitivities: what the fits use, `SparseLM.normal_equations` (loss, gradient and Gauss-Newton matrix from "
-              "each window's forward sensitivities over the parameters it depends on) over `SparseLM.loss`.", "",
-              "| problem | parameters | loss (s) | value+grad, reverse (s) | ratio | loss (s) | value+grad+J^T J, sensitivities (s) | ratio | target |",
+              "each window's forward sensitivities over the parameters it depends on) over `SparseLM.loss`. Each pair "
+              "timed in turn, the median of each.", "",
+              "| problem | parameters (per window) | loss (s) | value+grad, reverse (s) | ratio | loss (s) | value+grad+J^T J, sensitivities (s) | ratio | target |",
               "|---|---|---|---|---|---|---|---|---|"]
         for k, v in rep["gradient"].items():
             sens = (f"{v['sensitivity_loss_s']:.3f} | {v['sensitivity_value_grad_gn_s']:.3f} | {v['sensitivity_ratio']:.2f}"
                     if "sensitivity_ratio" in v else " | | ")
-            L.append(f"| {k} | {v['parameters']} | {v['loss_s']:.3f} | {v['value_and_grad_s']:.3f} | {v['ratio']:.2f} | {sens} | <= 5 |")
+            per = f" ({v['window_columns'][0]}-{v['window_columns'][1]})" if "window_columns" in v else ""
+            L.append(f"| {k} | {v['parameters']}{per} | {v['loss_s']:.3f} | {v['value_and_grad_s']:.3f} | {v['ratio']:.2f} | {sens} | <= 5 |")
         L.append("")
     if "batching" in rep:
         L += ["## Batching", "", f"{rep['batching']['test']}.", "",

@@ -35,6 +35,7 @@ from typing import ClassVar
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
 from .friction import StribeckFriction, _smoothstep, _soft_saturate
@@ -71,6 +72,13 @@ class AbstractEffect(eqx.Module):
 
     def n_states(self, configuration: str) -> int:
         return 0
+
+    def relevant_entries(self, field: str, configuration: str):
+        """Which entries of parameter ``field`` can change what a test of ``configuration``
+        reports: a boolean mask over the field's entries, or None for all of them. A fit
+        carries a window's Jacobian column only for the entries that can; a column that is
+        identically zero costs the forward sensitivities as much as one that is not."""
+        return None
 
     #: Field holding the effect's time constant or delay(s) (s), if it has one.
     time_field: ClassVar[str | None] = None
@@ -718,6 +726,14 @@ class SensorDelay(AbstractEffect):
 
     time_field: ClassVar[str] = "delay_s"
 
+    def relevant_entries(self, field, configuration):
+        # A driven rod's pressures are inputs read through the sensors: every channel counts.
+        if configuration == "cylinder_driven":
+            return None
+        from .circuit import SIGNALS
+
+        return np.array([name in SIGNALS[configuration] for name in DELAY_SIGNALS])
+
     def observe(self, t, signals):
         return self._shift(t, signals, -1.0)
 
@@ -762,6 +778,13 @@ class SensorOffsets(AbstractEffect):
     null: ClassVar[dict] = {k: 0.0 for k in ("o_p_vessel", "o_p_A", "o_p_B", "o_x", "o_F", "o_p_supply")}
     probe: ClassVar[dict] = null
     configurations: ClassVar[tuple] = ("vessel", "cylinder_fixed", "cylinder_free", "cylinder_driven")
+
+    def relevant_entries(self, field, configuration):
+        if configuration == "cylinder_driven" or field == "o_p_supply":
+            return None
+        from .circuit import SIGNALS
+
+        return np.array(field[2:] in SIGNALS[configuration])
 
     def supply_pressure(self, p_s):
         return p_s - self.o_p_supply

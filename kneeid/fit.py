@@ -116,6 +116,9 @@ class Parametrisation:
         if "vessel.dead_volume" in groups:
             leaves.append(_Leaf("vessel.dead_volume", lambda c: c.vessel.dead_volume, "log", np.ones((), bool), 1e-6))
         self.effect_configurations = {}
+        #: Per effect leaf and configuration, the entries that can change that configuration's
+        #: signals (:meth:`kneeid.effects.AbstractEffect.relevant_entries`; None: all).
+        self.effect_entries = {}
         if "effects" in groups:
             for i, e in enumerate(circuit.effects):
                 for fld, (kind, scale) in e.parameters.items():
@@ -124,16 +127,22 @@ class Parametrisation:
                     leaves.append(_Leaf(name, lambda c, i=i, f=fld: getattr(c.effects[i], f), kind,
                                         np.ones(shape, bool), scale))
                     self.effect_configurations[name] = tuple(e.configurations)
+                    self.effect_entries[name] = {conf: e.relevant_entries(fld, conf) for conf in e.configurations}
         self.leaves = leaves = [lf for lf in leaves if np.any(lf.mask)]
         self.sizes = [int(np.sum(lf.mask)) for lf in leaves]
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)]).astype(int)
         self.u_grid = np.asarray(circuit.valve.u_grid)
 
-    def relevant(self, configuration: str, u_values, u_shift: float = 0.0, min_weight: float = 0.05) -> np.ndarray:
+    def relevant(self, configuration: str, u_values, u_shift: float = 0.0, min_weight: float = 0.05,
+                 channel: int | None = None) -> np.ndarray:
         """Indices of theta that a test of ``configuration`` driven by commands ``u_values``
         can inform: table entries whose linear-interpolation weight at some visited command is
         at least ``min_weight`` (weaker ties are not identifiable and stay held), and the
-        global leaves that configuration uses."""
+        global leaves that configuration uses. A vessel test on ``channel`` (0: A, 1: B)
+        informs only that channel's two paths (Eq 4.20 has one port): the other channel's
+        entries are left out, since their columns of its Jacobian are zero and carrying them
+        through the forward sensitivities costs as much as a column that is not."""
+        other = {0: "valve.B_", 1: "valve.A_"}.get(channel) if configuration == "vessel" else None
         u = np.unique(np.round(np.asarray(u_values) - u_shift, 4))
         step = self.u_grid[1] - self.u_grid[0]
         pos = np.clip((u - self.u_grid[0]) / step, 0, len(self.u_grid) - 1)
@@ -147,9 +156,13 @@ class Parametrisation:
         for lf, off, n in zip(self.leaves, self.offsets[:-1], self.sizes):
             if lf.name.startswith("effects."):
                 if configuration in self.effect_configurations[lf.name]:
-                    out += list(range(off, off + n))
+                    keep = self.effect_entries[lf.name][configuration]
+                    keep = np.ones(n, bool) if keep is None else np.broadcast_to(keep, lf.mask.shape)[lf.mask]
+                    out += [off + j for j in np.flatnonzero(keep)]
                 continue
             if lf.name.startswith("valve.") and configuration == "cylinder_driven":
+                continue
+            if other is not None and lf.name.startswith(other):
                 continue
             if lf.name.startswith("valve.") and np.ndim(lf.mask) == 1:
                 entries = np.flatnonzero(lf.mask)
@@ -959,8 +972,9 @@ def _huber_weight(r, c):
 class SparseLM:
     """Levenberg-Marquardt that exploits the block structure of the joint problem.
 
-    Each window depends on a small subset of theta (its command levels' table entries plus the
-    global leaves of its configuration, :meth:`Parametrisation.relevant`); its Jacobian block
+    Each window depends on a small subset of theta (its command levels' table entries, a vessel
+    test's of its own channel only, plus the global leaves of its configuration and the effect
+    entries that can change its signals, :meth:`Parametrisation.relevant`); its Jacobian block
     is computed by forward-mode autodiff through diffrax over that subset only (``vmap`` over
     the windows of a batch) and scattered into the full normal equations J^T J, J^T r (plus
     the window-state and table-smoothness priors). The data loss is Huber's (threshold
@@ -1020,7 +1034,9 @@ class SparseLM:
         self.fns = []
         for b, rows in zip(batches, locals_):
             rows = [np.where(r < 0, dummy, r) for r in rows]
-            idx = [param.relevant(b.configuration, cmd, shift) for cmd in b.commands]
+            channels = np.broadcast_to(np.asarray(b.inputs.channel), (len(b.commands),))
+            idx = [param.relevant(b.configuration, cmd, shift, channel=int(ch))
+                   for cmd, ch in zip(b.commands, channels)]
             n = max(1, max(len(i) for i in idx))
             glob = [np.concatenate([i, np.full(n - len(i), dummy)]) for i in idx]
             b.index = np.stack([np.concatenate([g, r]) for g, r in zip(glob, rows)]).astype(int)

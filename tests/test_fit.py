@@ -366,3 +366,52 @@ def test_windows_chunked_by_cost_give_the_same_loss_and_normal_equations():
     assert f2 == pytest.approx(f1, rel=1e-9) and l2 == pytest.approx(l1, rel=1e-9)
     np.testing.assert_allclose(g2, g1, rtol=1e-7, atol=1e-9 * np.abs(g1).max())
     np.testing.assert_allclose(A2, A1, rtol=1e-7, atol=1e-9 * np.abs(A1).max())
+
+
+@pytest.mark.parametrize("configuration,channel", [("vessel", 0), ("vessel", 1), ("cylinder_fixed", 0)])
+def test_relevant_entries_hold_every_nonzero_column_of_a_tests_jacobian(configuration, channel):
+    """Parametrisation.relevant leaves out the entries a test cannot inform (a vessel test's
+    other channel, the offsets and delays of signals its configuration does not report): the
+    fits then carry no column for them. Every column left out must be zero in the full
+    Jacobian of the test's signals, and leaving out must not be vacuous."""
+    import jax
+
+    from kneeid.circuit import SIGNALS, SolverSettings, make_inputs
+    from kneeid.effects import SensorOffsets, make_effect
+    from kneeid.gas import P_ATM
+
+    c = eqx.tree_at(lambda c: c.effects, thesis_circuit(), (SensorOffsets(), make_effect("sensor_delay")))
+    param = Parametrisation(c, ("valve.A_eff", "valve.b", "effects", "cylinder.dead_volumes", "vessel.dead_volume"))
+    t = np.arange(0.0, 0.3, 1e-3)
+    th = np.arange(0.0, 0.3, 1e-2)
+    # Both flow directions of each port, midway between table nodes (0.2 V apart), where no
+    # weak tie (below min_weight) is left out by design.
+    u = np.where(th < 0.15, 6.5, 3.5)
+    inputs = make_inputs(t, u, th, np.full(t.shape, 7e5), channel=channel, volume=4e-4,
+                         initial=[3e5, 3e5, 0.0] if configuration == "cylinder_fixed" else [3e5, P_ATM, 0.0])
+    settings = SolverSettings(adjoint="forward")
+    theta = param.pack(c)
+
+    def signals(th_):
+        sim = param.unpack(th_, c).simulate(configuration, inputs, settings)
+        return jnp.concatenate([sim.signals[k] for k in SIGNALS[configuration]])
+
+    J = np.asarray(jax.jacfwd(signals)(theta))
+    assert np.all(np.isfinite(J))
+    rel = param.relevant(configuration, u, float(c.valve.u_neutral) - 5.0, channel=channel)
+    names = np.asarray(param.names())
+    out = np.setdiff1d(np.arange(len(names)), rel)
+    scale = np.abs(J).max(axis=0)
+    assert np.all(scale[out] == 0.0), names[out][scale[out] != 0.0]
+    # What was left out would have been carried before: the other channel's table entries at
+    # these commands, the other signals' offsets and delays.
+    everything = param.relevant(configuration, u, float(c.valve.u_neutral) - 5.0)
+    dropped = set(names[np.setdiff1d(everything, rel)])
+    if configuration == "vessel":
+        other = "B" if channel == 0 else "A"
+        assert any(n.startswith(f"valve.{other}_") for n in dropped)
+        assert {"effects.sensor_offsets.o_p_A", "effects.sensor_delay.delay_s[3]"} <= set(names[out])
+    # Each signal's own offset and delay are informed.
+    for k in SIGNALS[configuration]:
+        assert scale[list(names).index(f"effects.sensor_offsets.o_{k}")] > 0.0
+    assert scale[list(names).index("effects.sensor_offsets.o_p_supply")] > 0.0

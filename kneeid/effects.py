@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from .circuit import SIGNALS
 from .friction import StribeckFriction, _smoothstep, _soft_saturate
 from .gas import P_ATM, R_AIR, T_REF
 
@@ -730,8 +731,6 @@ class SensorDelay(AbstractEffect):
         # A driven rod's pressures are inputs read through the sensors: every channel counts.
         if configuration == "cylinder_driven":
             return None
-        from .circuit import SIGNALS
-
         return np.array([name in SIGNALS[configuration] for name in DELAY_SIGNALS])
 
     def observe(self, t, signals):
@@ -782,8 +781,6 @@ class SensorOffsets(AbstractEffect):
     def relevant_entries(self, field, configuration):
         if configuration == "cylinder_driven" or field == "o_p_supply":
             return None
-        from .circuit import SIGNALS
-
         return np.array(field[2:] in SIGNALS[configuration])
 
     def supply_pressure(self, p_s):

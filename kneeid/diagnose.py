@@ -63,9 +63,14 @@ from .fit import (FIT_SETTINGS, HUBER, Parametrisation, SparseLM, _sigmas, _writ
 from .recording import Recording
 from .signals import cycles_used, moving_average
 
-#: Nominal parameters re-estimated in every fit of the diagnosis (the thesis's identified
-#: quantities; u_neutral is held: freeing it is the valve_null_offset candidate).
-NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.beta", "friction", "cylinder.dead_volumes", "effects")
+#: Nominal parameters re-estimated in every fit of the diagnosis: the thesis's identified
+#: quantities, the extended flow function's four table columns among them (Table 4.2:
+#: A_eff, b, a, beta); u_neutral is held: freeing it is the valve_null_offset candidate.
+#: With the cracking ratio a held at the appendix I values, the nominal fit of a clean rig
+#: whose valve follows ISO 6358 (a = 1; the thesis's ISO tables) stopped at loss 349 300
+#: (held-out p_A 30x the noise MAE); with a free it reached 2 731, kneeid's own rig's 2 566
+#: at the same seed (``experiments/foreign_rig.py``).
+NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "friction", "cylinder.dead_volumes", "effects")
 _PIN = 1e12
 #: Most LM iterations of a held-out prediction (window states and the parameters its prior
 #: frees); it stops where converged. (8 left a nominal control's prediction at 1 820.2 where it

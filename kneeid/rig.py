@@ -126,6 +126,8 @@ class VirtualRig:
     supply_ripple_Pa: float = 1.5e3
     noise_scale: float = 1.0
     circuit: Circuit | None = None
+    #: What ``circuit`` is, for the recording's provenance.
+    circuit_label: str = "thesis model (appendix I parameters)"
 
     def __post_init__(self):
         unknown = set(self.effects) - set(EFFECTS)
@@ -398,7 +400,7 @@ class VirtualRig:
             tests[proto.test_id] = Test(proto.test_id, attrs, data)
             if progress is not None:
                 progress(i + 1, len(protos), proto.test_id)
-        prov = ("synthetic: kneeid.rig.VirtualRig, thesis model (appendix I parameters) with hidden effects "
+        prov = (f"synthetic: kneeid.rig.VirtualRig, {self.circuit_label} with hidden effects "
                 f"{sorted(self.params) or 'none'}; settings " + json.dumps(self.settings(), sort_keys=True)
                 + (f"; decimated from {self.sample_rate_hz:g} Hz to {out_rate:g} Hz by block averaging" if factor > 1 else ""))
         return Recording(tests=tests, rig="virtual rig: SU knee simulator A/P circuit (kneeid)", provenance=prov,

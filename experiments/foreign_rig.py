@@ -33,6 +33,28 @@ noise), the ratio the scenario table calls "nominal / noise". Rows go to ``forei
 after each variant (atomically; a rerun skips finished ones), each recording to
 ``<variant>_<seed>.h5`` (synthetic, says which variant made it), for ``kneeid fit`` or
 ``kneeid diagnose``.
+
+Measured (seed 952, session 47; held-out mean ratio p_vessel / p_A / p_B / x / F, the fitted
+tests' in brackets where they matter):
+
+* home 1.09 / 1.15 / 1.15 / 1.54 / 1.18, nominal loss 2 565.8;
+* specimen 24.98 / 1.50 / 1.29 / 1.67 / 1.89 (fitted 1.05 / 1.11 / 1.04 / 1.18 / 1.04): fitted
+  to the noise; the held-out vessel sine crosses table entries no fitted test visits, which
+  keep the start's values (the diagnosis re-estimates them on each held-out test);
+* iso_constant 11.32 / 30.11 / 37.77 / 14.76 / 12.02, loss 349 300.6; theoretical_constant
+  22.15 / 32.88 / 43.39 / 16.58 / 16.05, loss 142 919.8; iso_pugi 66.69 / 47.90 / 59.49 / 48.17
+  / 30.45 (fitted 39.83 / 23.39 / 25.33 / 46.01 / 7.62), loss 453 407.0; theoretical_pugi 67.73
+  / 47.62 / 55.83 / 55.59 / 25.00, loss 447 205.0: a valve unlike the thesis's is not fitted.
+
+With the cracking ratio a freed in the nominal fit (``kneeid.diagnose.NOMINAL_GROUPS`` plus
+``valve.a``): iso_constant loss 2 731.0, fitted tests 1.03 / 1.37 / 1.42 / 1.54 / 1.14 (held
+out 11.17 / 6.18 / 23.11 / 1.87 / 41.58, the unvisited entries), and its whole diagnosis
+concludes none (2 891 s); theoretical_pugi loss 30 895.6 (12x the noise in 2 L / n), whole-test
+fitted p_A 40x: a pressure-ratio Cd is not followed by the extended function's shape alone
+(``kneeid compare-flow`` on it: extended/constant 0.60 kPa median MAE on the orifice tests,
+any model with Pugi's Cd 0.13 kPa, the noise); home loss 2 501.6 but held out 1.18 / 1.78 /
+1.32 / 1.61 / 2.01 (the extra freedom fits the fitted tests' nodes and predicts the others
+worse).
 """
 
 import argparse

@@ -197,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--init-tables", default="best", choices=["best", "start"],
                    help="orifice stage's start tables: per path the start's or the classic per-test procedure's, "
                         "whichever simulates that path's orifice tests better ('best', default), or the start's")
-    f.add_argument("--max-steps", type=int, default=6, help="LM iterations per stage (the joint stage gets a third)")
+    f.add_argument("--max-steps", type=int, default=6, help="LM iterations per stage (the joint stage gets a third); a stage still far from the noise (2 L / n > 1.5) goes on, up to 5x")
     f.add_argument("--window", type=float, default=1.0, help="multiple-shooting window length (s)")
     f.add_argument("--joint-window", type=float, default=None,
                    help="the joint stage's window length (s; default: --window)")

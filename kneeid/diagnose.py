@@ -63,14 +63,18 @@ from .fit import (FIT_SETTINGS, HUBER, Parametrisation, SparseLM, _sigmas, _writ
 from .recording import Recording
 from .signals import cycles_used, moving_average
 
-#: Nominal parameters re-estimated in every fit of the diagnosis: the thesis's identified
-#: quantities, the extended flow function's four table columns among them (Table 4.2:
-#: A_eff, b, a, beta); u_neutral is held: freeing it is the valve_null_offset candidate.
-#: With the cracking ratio a held at the appendix I values, the nominal fit of a clean rig
-#: whose valve follows ISO 6358 (a = 1; the thesis's ISO tables) stopped at loss 349 300
-#: (held-out p_A 30x the noise MAE); with a free it reached 2 731, kneeid's own rig's 2 566
-#: at the same seed (``experiments/foreign_rig.py``).
-NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "friction", "cylinder.dead_volumes", "effects")
+#: Nominal parameters re-estimated in every fit of the diagnosis (the thesis's identified
+#: quantities; u_neutral is held: freeing it is the valve_null_offset candidate). The
+#: cracking ratio a is held at its appendix I values. Freed, it fits a clean rig whose valve
+#: follows ISO 6358 (a = 1, the thesis's ISO tables) to the noise (nominal loss 2 731 against
+#: 349 300 held, kneeid's own rig 2 566 at that seed; the whole diagnosis of that rig then
+#: concludes none, as it does on the clean hb2_null_a), but on two small-opening vessel tests
+#: it absorbs a concealed 0.03 V valve null offset (nominal loss 955 against 2.8e5 held), and
+#: on the held-back +4 mV offset scenario the nominal fit reached 2 425.0 (held: 9 482.5; the
+#: offset's accepted fit 2 374.8): a shift of the command moves every column of the tables,
+#: and a held column is what makes the shift visible (``experiments/foreign_rig.py``;
+#: README, "Scripts").
+NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.beta", "friction", "cylinder.dead_volumes", "effects")
 _PIN = 1e12
 #: Most LM iterations of a held-out prediction (window states and the parameters its prior
 #: frees); it stops where converged. (8 left a nominal control's prediction at 1 820.2 where it

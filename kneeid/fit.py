@@ -723,7 +723,7 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
         max_steps: int = 30, chunk: int = 5, optimizer: str = "sparse-lm", settings: SolverSettings | None = None,
         checkpoint: Path | None = None, log=print, learning_rate: float = 0.02,
         window_states: bool = True, window_init: dict | None = None, table_prior: str | bool = "start",
-        table_entries: dict | None = None) -> FitResult:
+        table_entries: dict | None = None, extend_above: float | None = None, extend_factor: int = 5) -> FitResult:
     """Fit the ``groups`` of ``base`` to the tests ``test_ids`` of ``rec`` all at once.
 
     ``optimizer``: "lm" (optimistix Levenberg-Marquardt, forward-mode Jacobian) or "adam"
@@ -738,8 +738,11 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
     e.g. the thesis's tables, is kept where the data say nothing), "table" on the tables
     themselves between the first and last entry some test visits (a start of unknown quality:
     an entry between visited ones is interpolated from them; beyond them the correction stays
-    the prior), None (or False) none. Standard errors come from the Gauss-Newton curvature,
-    conditional on the window states."""
+    the prior), None (or False) none. ``extend_above`` (sparse-lm): where the fit has not
+    converged after ``max_steps`` iterations and its data loss is still above this many
+    times half the residual count (2 L / n, 1 at the noise: the residuals are in noise
+    levels), it goes on, ``max_steps`` at a time, up to ``extend_factor`` x ``max_steps``.
+    Standard errors come from the Gauss-Newton curvature, conditional on the window states."""
     import optax
     import optimistix as optx
 
@@ -778,8 +781,20 @@ def fit(base: Circuit, rec: Recording, test_ids, groups=("valve.A_eff", "valve.b
             saved = dict(zip(ck_names[P:], np.asarray(theta)[P:]))
             full = full.at[P:].set(jnp.asarray([saved.get(n, v) for n, v in zip(lmz.local_names, init_states)]))
         names = param.names() + lmz.local_names
-        full, history, it, converged, _ = lmz.run(full, it if done else max_steps, log, checkpoint, names, history,
-                                                  it, lam)
+        full, history, it, converged, lam = lmz.run(full, it if done else max_steps, log, checkpoint, names, history,
+                                                    it, lam)
+        # Going on while far from the noise (extend_above): max_steps is a budget for a start
+        # near the answer, not a stopping rule for one far from it.
+        cap = max_steps * extend_factor
+        while (extend_above is not None and not done and not converged and max_steps <= it < cap
+               and 2.0 * (history[-1] - lmz._prior(full)) / max(n_res, 1) > extend_above):
+            ratio = 2.0 * (history[-1] - lmz._prior(full)) / max(n_res, 1)
+            budget = min(it + max_steps, cap)
+            log(f"  2 L / n = {ratio:.3g} after {it} iterations, above {extend_above:g}: going on to {budget}")
+            stop = it
+            full, history, it, converged, lam = lmz.run(full, budget, log, checkpoint, names, history, it, lam)
+            if it < budget or it == stop:  # stopped by itself: converged or no decrease found
+                break
         converged = was_converged if done else converged
         last = lmz.last_data
         if last is None:  # no iteration ran (a finished stage resumed)
@@ -1448,6 +1463,15 @@ def _write_json(path: Path, doc: dict):
     tmp.replace(path)
 
 
+#: A stage of ``kneeid fit`` goes on past ``--max-steps`` (up to 5x) while its 2 L / n is above
+#: this (its RMS residual 1.22 noise levels): ``--max-steps`` is sized for a start near the
+#: answer. On the bundled data every stage ends below it at the default 6 (orifice 0.95,
+#: cylinder 1.10, joint 0.99), so nothing changes there; on a clean rig whose valve follows
+#: ISO 6358 (the thesis's ISO tables, ``experiments/foreign_rig.py``) the six iterations of
+#: the orifice stage left it at 7.75 and the cylinder stage at 157, and whole-test p_A at a
+#: median MAE of 27.8 kPa on the training tests (240x the noise).
+EXTEND_ABOVE = 1.5
+
 STAGES = {
     "orifice": (("valve.A_eff", "valve.b", "valve.a", "valve.beta"), ("vessel",)),
     # The cylinder tests also inform the table areas at their commands (near neutral, between
@@ -1588,7 +1612,8 @@ def run_fit_cli(args):
         res = fit(circuit, rec, ids, groups, window=joint_window if stage == "joint" else args.window,
                   max_steps=args.max_steps if stage != "joint" else max(1, args.max_steps // 3),
                   checkpoint=out / f"checkpoint_{stage}.npz", log=log, window_init=states,
-                  table_prior=table_prior if stage == "orifice" else None, table_entries=entries)
+                  table_prior=table_prior if stage == "orifice" else None, table_entries=entries,
+                  extend_above=EXTEND_ABOVE)
         if stage == "orifice":
             orifice_undetermined = list(res.undetermined)
         circuit = res.circuit

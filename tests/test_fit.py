@@ -128,6 +128,29 @@ def test_joint_fit_recovers_perturbed_orifice_areas(vessel_rec, tmp_path):
     assert (tmp_path / "ck.npz").exists()
 
 
+def test_a_fit_far_from_the_noise_goes_on_past_max_steps(vessel_rec):
+    """extend_above: where max_steps leaves the loss far above the noise (2 L / n over the
+    threshold), the fit goes on, max_steps at a time, to convergence or below the threshold,
+    along the same path; without it it stops at max_steps."""
+    truth = thesis_circuit()
+    start = truth
+    for path, f in {"A_inlet": 0.65, "A_exhaust": 1.4}.items():
+        start = eqx.tree_at(lambda c, p=path: getattr(c.valve, p).A_eff, start,
+                            getattr(truth.valve, path).A_eff * f)
+    tests = list(vessel_rec.tests)
+    short = fit(start, vessel_rec, tests, ("valve.A_eff",), max_steps=2, log=lambda s: None)
+    lines = []
+    longer = fit(start, vessel_rec, tests, ("valve.A_eff",), max_steps=2, log=lines.append, extend_above=1.5,
+                 extend_factor=5)
+    n = next(int(s.split(" residuals")[0].split()[-1]) for s in lines if s.startswith("fit:"))
+    assert short.iterations == 2 and 2 * short.loss_history[-1] / n > 1.5
+    assert any("going on to 4" in s for s in lines)
+    assert 2 < longer.iterations <= 10
+    assert longer.converged or 2 * longer.loss_history[-1] / n <= 1.5
+    assert 2 * longer.loss_history[-1] / n < 0.1 * (2 * short.loss_history[-1] / n)
+    np.testing.assert_allclose(longer.loss_history[:3], short.loss_history, rtol=1e-12)
+
+
 def test_table_prior_on_the_tables_interpolates_unvisited_entries_from_their_neighbours(vessel_rec):
     # A start of unknown quality: A_inlet scattered entry by entry. With the prior on the
     # table itself ("table"), an entry no test visits is the log-linear interpolation of its

@@ -14,7 +14,8 @@ truth where the candidate's parameter has a counterpart in the rig's truth model
 ``summary.json`` / ``summary.md`` after every scenario (a rerun skips finished ones).
 
 The ``heldback`` set uses other seeds and magnitudes than ``dev`` and was not looked at while
-the diagnosis was developed.
+the diagnosis was developed. The ``foreign`` set's rigs are built on another of the thesis's
+orifice models (ISO 6358, the theoretical function, Pugi's Cd; ``FOREIGN``).
 """
 
 import argparse
@@ -32,6 +33,7 @@ from kneeid.batch import use_cpu_cores  # noqa: E402
 
 use_cpu_cores()  # one host CPU device per core, before JAX starts its backend
 
+from kneeid.circuit import thesis_circuit  # noqa: E402
 from kneeid.diagnose import diagnose  # noqa: E402
 from kneeid.fit import noise_level  # noqa: E402
 from kneeid.protocols import diagnosis_protocols  # noqa: E402
@@ -111,6 +113,21 @@ HELDBACK = [
     ("hb2_sensor_delay", {"sensor_delay": {"signal": "p_A", "delay_s": 0.002}}, 946),
 ]
 
+#: Rigs built on another of the thesis's orifice models than kneeid's own (its appendix I
+#: tables for that model), each with a fourth entry naming it: the diagnosis must choose that
+#: model's form (kneeid.compare.select_flow_model) and then find the effect as on its own rig.
+#: Added in session 48 with the choice, before any run of them; seeds no run had used,
+#: magnitudes those of the hb2 scenarios.
+FOREIGN = [
+    ("fr_iso_null", {}, 961, "iso1989/constant"),
+    ("fr_iso_frictional_lag", {"frictional_lag": {"tau_s": 0.01}}, 962, "iso1989/constant"),
+    ("fr_theoretical_pugi_null", {}, 963, "theoretical/pugi"),
+    ("fr_theoretical_pugi_pressure_dependent_friction", {"pressure_dependent_friction": {"kappa": 0.1}}, 964,
+     "theoretical/pugi"),
+    ("fr_iso_pugi_valve_null_offset", {"valve_null_offset": {"offset_V": 0.004}}, 965, "iso1989/pugi"),
+    ("fr_theoretical_sensor_delay", {"sensor_delay": {"signal": "p_A", "delay_s": 0.002}}, 966, "theoretical/constant"),
+]
+
 
 def gap_to_floor(imp: dict, sigma_true: float, sigma_estimated: float) -> dict:
     """Fraction of the gap to the noise floor closed on held-out tests. The floor is the MAE
@@ -178,7 +195,7 @@ def recovered_vs_truth(effects: dict, finding: dict):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--set", choices=["dev", "heldback"], default="dev")
+    ap.add_argument("--set", choices=["dev", "heldback", "foreign"], default="dev")
     ap.add_argument("--out", default="out/scenarios")
     ap.add_argument("--only", nargs="*")
     ap.add_argument("--max-steps", type=int, default=20)
@@ -190,7 +207,7 @@ def main():
                     help="recompute the noise floor, gap and worst held-out columns of the rows already "
                          "in the summary (rows written before those columns were)")
     a = ap.parse_args()
-    scen = DEV if a.set == "dev" else HELDBACK
+    scen = {"dev": DEV, "heldback": HELDBACK, "foreign": FOREIGN}[a.set]
     if a.only:
         scen = [s for s in scen if s[0] in a.only]
     out = Path(a.out) / a.set
@@ -201,14 +218,17 @@ def main():
         _refloor(summary, out)
         _write_summary(summary, summary_path)
     mine = {}  # the rows this run wrote
-    for name, effects, seed in scen:
+    for name, effects, seed, *rig_model in scen:
         if name in summary:
             print(f"{name}: done earlier ({summary[name]['conclusion']})")
             continue
         t0 = time.time()
         rec_path = out / f"{name}.h5"
         if not rec_path.exists():
-            rec = VirtualRig(effects=effects, seed=seed).record(diagnosis_protocols(), output_rate_hz=RATE_HZ)
+            rig = (VirtualRig(effects=effects, seed=seed) if not rig_model else
+                   VirtualRig(effects=effects, seed=seed, circuit=thesis_circuit(*rig_model[0].split("/")),
+                              circuit_label=f"thesis model with the {rig_model[0]} orifice model (appendix I)"))
+            rec = rig.record(diagnosis_protocols(), output_rate_hz=RATE_HZ)
             write_recording(rec, rec_path)
         rec = read_recording(rec_path)
         rep = diagnose(rec, out / name, max_steps=a.max_steps, candidate_steps=a.candidate_steps, top=a.top,
@@ -222,6 +242,8 @@ def main():
         # names none; the best-scored candidate is reported beside it and not counted.
         named = acc[0]["effect"] if acc else "none"
         row = {"effects": effects, "seed": seed, "top1": named, "top1_by_score": top["effect"],
+               "rig_orifice_model": rig_model[0] if rig_model else "extended/constant",
+               "orifice_model": rep["baseline"]["orifice_model"],
                "conclusion": rep["conclusion"],
                "truth": "+".join(sorted(effects)) or "none", "seconds": time.time() - t0, "improvement": imp}
         if imp:

@@ -188,8 +188,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--holdout", nargs="*", default=None, help="test ids held out for validation")
     f.add_argument("--train", nargs="*", default=None, choices=["orifice", "cylinder", "joint"],
                    help="stages to run, in order (default: orifice cylinder joint)")
-    f.add_argument("--flow-function", default="extended")
-    f.add_argument("--discharge", default="constant")
+    f.add_argument("--flow-function", default="auto", choices=["auto", "theoretical", "iso1989", "extended", "iso2013"],
+                   help="orifice flow function; auto (default): the thesis model (Tables I.4-I.15) the training vessel "
+                        "tests follow, the extended one unless another fits them 10x better (kneeid.compare.select_flow_model)")
+    f.add_argument("--discharge", default="auto", choices=["auto", "constant", "pugi"],
+                   help="discharge coefficient; auto (default): chosen with the flow function")
     f.add_argument("--start", default="thesis", help="thesis | perturbed:SEED")
     f.add_argument("--table-prior", default="start", choices=["start", "table"],
                    help="valve tables' smoothness prior on the correction to the start tables ('start', default) or, "

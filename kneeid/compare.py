@@ -22,7 +22,7 @@ import equinox as eqx
 import numpy as np
 
 from .circuit import Circuit, thesis_circuit
-from .fit import _signal_level, _write_json, default_split, fit, metrics, simulate_tests
+from .fit import _sigmas, _signal_level, _write_json, default_split, fit, metrics, simulate_tests
 from .recording import Recording
 
 #: The thesis's two reference MAEs for the 2 Hz sine test with the extended model (section 4.4.2).
@@ -38,6 +38,50 @@ AGREE_FRACTION = 0.005
 def default_models(flows=DEFAULT_FLOWS, discharges=DEFAULT_DISCHARGES) -> dict[str, Circuit]:
     """name -> starting circuit (the thesis tables of that variant), e.g. "extended/constant"."""
     return {f"{f}/{d}": thesis_circuit(f, d) for f in flows for d in discharges}
+
+
+#: The thesis's identified orifice models (Tables I.4-I.15: each flow function with each
+#: discharge coefficient, its own tables), among which :func:`select_flow_model` chooses.
+THESIS_MODELS = tuple(f"{f}/{d}" for f in ("extended", "iso1989", "theoretical") for d in DEFAULT_DISCHARGES)
+#: :func:`select_flow_model` leaves the default model only for one whose vessel tests' mean
+#: squared normalised residual is this many times smaller. Measured (session 48, 5 fitted
+#: vessel tests of the diagnosis protocols, each rig's true model at 1.3-1.5, the noise): on
+#: kneeid's own rig with a concealed valve effect (null offset 4 mV, leakage 5.7e-12 and
+#: 9e-12 kg/(s Pa)) extended/constant 10.6-35.2 and every other model 561-1.9e5; on rigs
+#: built on another thesis model the default 7.5e4-1.9e5 and the next-best other model 2.6e3
+#: or more.
+SELECT_FACTOR = 10.0
+
+
+def select_flow_model(rec: Recording, test_ids, models=THESIS_MODELS, default: str = "extended/constant",
+                      factor: float = SELECT_FACTOR, log=print) -> tuple[str, Circuit, dict]:
+    """Which of the thesis's orifice models the recording's vessel tests ``test_ids`` follow:
+    each model (``"flow/discharge"``, its appendix I tables, nothing fitted) simulates the
+    tests, and its score is the mean over tests of the mean squared vessel-pressure residual
+    over the noise level (1 at the noise; the sensor offset adds alike to every model).
+    ``default`` is kept unless another model scores ``factor`` times lower: the tables are
+    re-identified afterwards, so the choice is of the model's form, and it is only left on
+    evidence no concealed effect of the default's form produces (:data:`SELECT_FACTOR`).
+    Returns (name, circuit, name -> score); with no vessel test, the default with no scores."""
+    ves = [t for t in test_ids if rec.tests[t].configuration == "vessel" and "p_vessel" in rec.tests[t].data]
+    make = lambda n: thesis_circuit(*n.split("/"))
+    if not ves:
+        return default, make(default), {}
+    sigma = _sigmas(rec, ves)["p_vessel"]
+    scores = {}
+    for name in dict.fromkeys((default,) + tuple(models)):
+        try:
+            sims = simulate_tests(make(name), rec, ves)
+            s = float(np.mean([np.mean(((sims[t]["p_vessel"] - rec.tests[t].data["p_vessel"]) / sigma) ** 2)
+                               for t in ves]))
+        except Exception:  # noqa: BLE001 - a model whose solve fails does not follow the tests
+            s = np.inf
+        scores[name] = s if np.isfinite(s) else np.inf
+    best = min(scores, key=scores.get)
+    chosen = best if scores[best] * factor < scores[default] else default
+    log(f"  orifice model: {chosen} (vessel tests' mean squared residual over the noise: "
+        + ", ".join(f"{n} {v:.3g}" for n, v in sorted(scores.items(), key=lambda kv: kv[1])) + ")")
+    return chosen, make(chosen), scores
 
 
 def groups_for(circuit: Circuit) -> tuple[str, ...]:

@@ -3,7 +3,8 @@ effects of :mod:`kneeid.effects`, model the best, and accept only what held-out 
 
 Pipeline (:func:`diagnose`; ``kneeid diagnose FILE --out DIR``):
 
-1. **Nominal fit** -- the thesis model plus sensor offsets (a nuisance of every model), fitted
+1. **Nominal fit** -- the thesis model (with the thesis orifice model the vessel tests follow,
+   :func:`kneeid.compare.select_flow_model`) plus sensor offsets (a nuisance of every model), fitted
    by :class:`kneeid.fit.SparseLM` to the training tests (multiple shooting, 1 s windows),
    from the free-rod tests' friction map and from the prior values; the better fit is kept.
 2. **Mismatch** -- whole-test simulations; residuals in sliding windows scored against the
@@ -1120,6 +1121,10 @@ class NominalFit:
     train: list
     held: list
     sigmas: dict
+    #: The orifice model fitted ("flow function/discharge coefficient") and, where it was
+    #: chosen by :func:`kneeid.compare.select_flow_model`, every thesis model's score.
+    orifice_model: str = "extended/constant"
+    orifice_scores: dict = dataclasses.field(default_factory=dict)
 
     @property
     def circuit(self) -> Circuit:
@@ -1129,14 +1134,25 @@ class NominalFit:
 def nominal_fit(rec: Recording, out: Path | None = None, *, max_steps: int = 20, window: float = 1.0,
                 start: Circuit | None = None, log=print) -> NominalFit:
     """The nominal fit of :func:`diagnose` (its step 1): the thesis circuit (or ``start``) with
-    the free-rod friction levels started from the quasi-static friction map, fitted with its
+    the orifice model the fitted vessel tests follow among the thesis's (Tables I.4-I.15,
+    :func:`kneeid.compare.select_flow_model`; the extended flow function with a constant Cd
+    unless another fits them far better), the free-rod friction levels started from the quasi-static friction map, fitted with its
     sensor offsets to the fitted tests for up to ``max_steps`` LM iterations, and again from the
     prior values; the better fit is kept (and saved to ``out/nominal.npz``, reused by a rerun)."""
     out = Path(out) if out is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     train, held = diagnosis_split(rec)
-    circuit = start if start is not None else thesis_circuit()
+    scores = {}
+    if start is None:
+        # A rig whose valve follows another of the thesis's models (ISO 6358, the theoretical
+        # function, Pugi's Cd) is not fitted from the extended one's form: with it, a clean ISO
+        # rig's nominal fit stopped at 349 300, 136x its own rig's (session 47).
+        from .compare import select_flow_model
+
+        model, circuit, scores = select_flow_model(rec, train, log=log)
+    else:
+        circuit, model = start, f"{start.valve.flow.name}/{start.valve.cd.name}"
     prior_circuit = circuit
     sigmas = _sigmas(rec, list(rec.tests))
     free_rod = [t for t in train if rec.tests[t].configuration == "cylinder_free"]
@@ -1150,7 +1166,7 @@ def nominal_fit(rec: Recording, out: Path | None = None, *, max_steps: int = 20,
     # The nominal model is fitted as its own (cheaper) circuit: thesis + sensor offsets.
     nom_prob = _problem(circuit, [])
     nom_train = _Fitter(nom_prob, rec, train, sigmas, window)
-    log("step 1: nominal fit (thesis model + sensor offsets)")
+    log(f"step 1: nominal fit (thesis model, {model}, + sensor offsets)")
     saved = out / "nominal.npz" if out is not None else None
     # Where the nominal fit starts, and the values it was made from (before the map).
     theta_starts = [("nominal start", _theta_at(nom_prob, {}))]
@@ -1181,7 +1197,7 @@ def nominal_fit(rec: Recording, out: Path | None = None, *, max_steps: int = 20,
             np.savez(tmp, theta=th_n, names=np.asarray(nom_prob.names), iterations=it, converged=conv,
                      state_names=np.asarray(list(states)), state_values=np.asarray(list(states.values())))
             tmp.replace(saved)
-    return NominalFit(nom_prob, nom_train, th_n, states, it, conv, theta_starts, train, held, sigmas)
+    return NominalFit(nom_prob, nom_train, th_n, states, it, conv, theta_starts, train, held, sigmas, model, scores)
 
 
 def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: int = 3, rivals: int = 1,
@@ -1723,8 +1739,13 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
         "format": "kneeid-diagnosis", "format_version": 1, "recording": rec.path,
         # Extension: the tests cut to their first command cycles (kneeid.signals.first_cycles).
         "cycles_used": cycles_used(rec),
-        "baseline": {"model": "thesis (extended flow function, constant Cd, Stribeck friction) + sensor offsets",
-                     "metrics": m_nom, "summary": _summary(m_nom)},
+        "baseline": {"model": f"thesis ({nf.orifice_model.replace('/', ' flow function, ')} Cd, Stribeck friction) "
+                              "+ sensor offsets",
+                     "metrics": m_nom, "summary": _summary(m_nom),
+                     # Extension: the thesis orifice model chosen and every one's score
+                     # (kneeid.compare.select_flow_model).
+                     "orifice_model": nf.orifice_model,
+                     "orifice_model_scores": {k: (v if np.isfinite(v) else None) for k, v in nf.orifice_scores.items()}},
         "mismatch": mismatch,
         "findings": findings,
         # Extension: the ranking of the other candidates given the accepted one (step 4b).
@@ -1979,7 +2000,15 @@ def report_markdown(rep: dict) -> str:
     if joint is not None:
         lines += ["Fitted together: " + ", ".join(_fmt_parameter(k, v, {}) for e in joint["effects"]
                                                   for k, v in joint["parameters"][e].items()), ""]
-    lines += ["## Baseline (nominal fit)", "", "| signal | median MAE |", "|---|---|"]
+    lines += ["## Baseline (nominal fit)", ""] + ([f"Model: {rep['baseline']['model']}.", ""]
+                                                  if "model" in rep["baseline"] else [])
+    scores = rep["baseline"].get("orifice_model_scores") or {}
+    if scores:
+        lines += ["Orifice model chosen on the fitted vessel tests (mean squared residual over the noise, thesis "
+                  "tables): " + ", ".join(f"{n} {'failed' if v is None else f'{v:.3g}'}" for n, v in
+                                          sorted(scores.items(), key=lambda kv: np.inf if kv[1] is None else kv[1]))
+                  + ".", ""]
+    lines += ["| signal | median MAE |", "|---|---|"]
     for k, v in rep["baseline"]["summary"].items():
         lines.append(f"| {k} | {v['mae']:.4g} {SIGNAL_UNITS.get(k, '')} |")
     lines += ["", "## Where the nominal model misses", "", "| test | signal | t (s) | regime | RMS / noise |",

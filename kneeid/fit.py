@@ -78,6 +78,10 @@ class Parametrisation:
         v = circuit.valve
         open_ = {p: np.asarray(getattr(v, p).A_eff) > 0 for p in PATHS}
         table_entries = table_entries or {}
+        # A table column the flow function does not read (Table 4.2: theoretical A_eff only,
+        # ISO 6358 A_eff and b) is not a parameter of the model: it is never trained.
+        cols = set(v.flow.table_parameters)
+        groups = tuple(g for g in groups if not (g in ("valve.b", "valve.a", "valve.beta") and g[6:] not in cols))
         for p in PATHS:
             if "valve.A_eff" in groups:
                 leaves.append(_Leaf(f"valve.{p}.A_eff", lambda c, p=p: getattr(c.valve, p).A_eff, "log",
@@ -1540,7 +1544,22 @@ def run_fit_cli(args):
     if args.holdout is not None:
         held = list(args.holdout)
         train = [t for t in (args.tests or rec.tests) if t not in held and rec.tests[t].configuration != "cylinder_driven"]
-    circuit = thesis_circuit(args.flow_function, args.discharge)
+    flow, cd = getattr(args, "flow_function", "auto"), getattr(args, "discharge", "auto")
+    model_stage = None
+    if "auto" in (flow, cd):
+        # The thesis orifice model the training vessel tests follow (the extended function with
+        # a constant Cd unless another fits them far better); the tables are identified after.
+        from .compare import THESIS_MODELS, select_flow_model
+
+        models = [m for m in THESIS_MODELS if flow in ("auto", m.split("/")[0]) and cd in ("auto", m.split("/")[1])]
+        default = f"{'extended' if flow == 'auto' else flow}/{'constant' if cd == 'auto' else cd}"
+        t0 = time.time()
+        chosen, circuit, scores = select_flow_model(rec, train, models, default=default)
+        model_stage = {"stage": "orifice_model", "groups": [], "tests": [t for t in train if rec.tests[t].configuration == "vessel"],
+                       "iterations": 0, "converged": True, "seconds": time.time() - t0,
+                       "report": {"chosen": chosen, "scores": {k: (v if np.isfinite(v) else None) for k, v in scores.items()}}}
+    else:
+        circuit = thesis_circuit(flow, cd)
     if args.start.startswith("perturbed"):
         circuit = perturb(circuit, int(args.start.split(":")[1]) if ":" in args.start else 0)
     table_prior = getattr(args, "table_prior", "start")
@@ -1555,7 +1574,7 @@ def run_fit_cli(args):
     t_run = time.time()
     log = lambda s: print(f"[{time.time() - t_run:6.0f} s] {s}", flush=True)
     log(f"kneeid fit {args.file}: {len(train)} training tests, {len(held)} held out")
-    stages_run, trained, states = [], set(), {}
+    stages_run, trained, states = ([model_stage] if model_stage else []), set(), {}
     orifice_undetermined = None
     replaced = set(PATHS)  # paths whose start tables the data did not keep (all, without init_tables)
     for stage in (args.train or ["orifice", "cylinder", "joint"]):

@@ -123,3 +123,7 @@ def test_fit_uses_the_first_cycle_of_a_multi_cycle_recording(tmp_path):
     assert "first 1 of 3 cycles (1000 of 3000 samples)" in p.stdout
     fj = json.loads((tmp_path / "fit" / "fit.json").read_text())
     assert fj["cycles_used"] == {"orifice_A_charge_6p6": 1}
+    # The orifice model was chosen on the vessel test (--flow-function / --discharge auto).
+    first = fj["optimizer"]["stages"][0]
+    assert first["stage"] == "orifice_model" and first["report"]["chosen"] == "extended/constant"
+    assert fj["model"]["flow_function"] == "extended" and fj["model"]["discharge_coefficient"] == "constant"

@@ -7,7 +7,7 @@ import pytest
 
 from kneeid import thesis_circuit
 from kneeid.cli import main
-from kneeid.compare import compare_flow, default_models, groups_for, _verdict
+from kneeid.compare import SELECT_FACTOR, compare_flow, default_models, groups_for, select_flow_model, _verdict
 from kneeid.protocols import dynamic_protocols, orifice_protocols
 from kneeid.recording import write_recording
 from kneeid.rig import VirtualRig
@@ -35,6 +35,37 @@ def _rig_file(tmp_path, truth, ids, seed):
     protos = [p for p in orifice_protocols() + dynamic_protocols() if p.test_id in ids]
     rec = VirtualRig(seed=seed, circuit=thesis_circuit(truth)).record(protos, output_rate_hz=200.0)
     return write_recording(rec, tmp_path / f"{truth}.h5")
+
+
+@pytest.mark.parametrize("truth", ["iso1989/constant", "theoretical/pugi", "extended/constant"])
+def test_the_orifice_model_a_rig_follows_is_chosen_among_the_thesis_models(truth):
+    """Vessel tests recorded from a rig built on one of the thesis's orifice models (its own
+    appendix I tables): that model simulates them at the noise (score near 1, the sensor
+    offset adding a little) and is chosen; every other model scores far worse."""
+    ids = {"orifice_A_charge_5p4", "orifice_B_discharge_6p6", "orifice_A_charge_8p0"}
+    protos = [p for p in orifice_protocols() if p.test_id in ids]
+    rec = VirtualRig(seed=11, circuit=thesis_circuit(*truth.split("/"))).record(protos, output_rate_hz=200.0)
+    lines = []
+    chosen, circuit, scores = select_flow_model(rec, list(rec.tests), log=lines.append)
+    assert chosen == truth and circuit.valve.flow.name == truth.split("/")[0]
+    assert circuit.valve.cd.name == truth.split("/")[1]
+    assert set(scores) == {f"{f}/{d}" for f in ("extended", "iso1989", "theoretical") for d in ("constant", "pugi")}
+    assert scores[truth] < 3.0
+    assert min(v for k, v in scores.items() if k != truth) > SELECT_FACTOR * scores[truth]
+    assert lines and f"orifice model: {truth}" in lines[0]
+
+
+def test_the_default_orifice_model_is_kept_without_strong_evidence():
+    """Another model is chosen only where it scores SELECT_FACTOR times lower than the
+    default; with no vessel test there is nothing to choose on."""
+    protos = [p for p in orifice_protocols() if p.test_id == "orifice_A_charge_5p4"]
+    rec = VirtualRig(seed=12, circuit=thesis_circuit("iso1989")).record(protos, output_rate_hz=200.0)
+    chosen, _, scores = select_flow_model(rec, list(rec.tests), ("iso1989/constant",), log=lambda s: None)
+    assert chosen == "iso1989/constant"
+    ratio = scores["extended/constant"] / scores["iso1989/constant"]
+    chosen, _, _ = select_flow_model(rec, list(rec.tests), ("iso1989/constant",), factor=2 * ratio, log=lambda s: None)
+    assert chosen == "extended/constant"
+    assert select_flow_model(rec, [], log=lambda s: None)[0::2] == ("extended/constant", {})
 
 
 def test_compare_flow_cli_writes_tables_plots_and_a_consistent_verdict(tmp_path):

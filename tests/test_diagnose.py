@@ -63,16 +63,16 @@ def test_split_holds_out_part_of_every_configuration():
     assert diagnosis_split(Recording(tests=tests)) == (train, held)
 
 
-def _vessel_recording(effects: dict, seed: int):
+def _vessel_recording(effects: dict, seed: int, circuit=None):
     """Six vessel tests (both channels, charge and discharge, three supply levels) from the
-    virtual rig concealing ``effects``, at 200 Hz."""
+    virtual rig (on ``circuit``, default the thesis's) concealing ``effects``, at 200 Hz."""
     from kneeid.protocols import orifice_protocols
     from kneeid.rig import VirtualRig
 
     keep = {"orifice_A_charge_5p4", "orifice_A_charge_7p0", "orifice_B_discharge_5p4", "orifice_A_discharge_4p6",
             "orifice_B_charge_4p6", "orifice_B_discharge_7p0"}
     protos = [p for p in orifice_protocols() if p.test_id in keep]
-    return VirtualRig(effects=effects, seed=seed).record(protos, output_rate_hz=200.0)
+    return VirtualRig(effects=effects, seed=seed, circuit=circuit).record(protos, output_rate_hz=200.0)
 
 
 _OFFSET_AND_DELAY = {"valve_null_offset": {"offset_V": 0.05}, "sensor_delay": {"signal": "p_vessel", "delay_s": 0.004}}
@@ -985,3 +985,20 @@ def test_nominal_fit_fits_the_thesis_model_to_the_fitted_tests_and_is_resumed(tm
     np.testing.assert_array_equal(again.theta, nf.theta)
     assert again.fitter.loss(again.theta, again.states) == pytest.approx(end, rel=1e-12)
     np.testing.assert_allclose(np.asarray(nf.problem.param.pack(nf.circuit)), nf.theta, rtol=0, atol=1e-9)
+    assert nf.orifice_model == "extended/constant" and nf.orifice_scores["extended/constant"] < 3.0
+
+
+def test_the_nominal_fit_of_a_rig_built_on_another_thesis_orifice_model_reaches_the_noise():
+    """A clean rig whose valve follows ISO 6358 with the thesis's ISO tables (Tables I.8-I.9):
+    the nominal fit chooses that model (kneeid.compare.select_flow_model), trains only the
+    columns it reads (A_eff, b) and reaches the noise. From the extended model's form the same
+    fit stays far above it (measured on this recording: 2 L / n 651 after 4 iterations, 1.00 here)."""
+    from kneeid import thesis_circuit
+    from kneeid.diagnose import nominal_fit
+
+    rec = _vessel_recording({}, seed=13, circuit=thesis_circuit("iso1989", "constant"))
+    nf = nominal_fit(rec, max_steps=4, log=lambda s: None)
+    assert nf.orifice_model == "iso1989/constant"
+    assert not any(n.startswith("valve.") and (".a[" in n or ".beta[" in n) for n in nf.problem.names)
+    n = nf.fitter.n_residuals()
+    assert 2 * nf.fitter.loss(nf.theta, nf.states) / n < 1.3

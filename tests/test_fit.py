@@ -16,6 +16,18 @@ from kneeid.protocols import Protocol
 from kneeid.rig import VirtualRig
 
 
+def test_parametrisation_trains_only_the_table_columns_the_flow_function_reads():
+    """Table 4.2: the theoretical function reads A_eff, ISO 6358 A_eff and b, the extended one
+    all four columns; a column the model never reads is not one of its parameters."""
+    groups = ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "friction")
+    cols = lambda flow: {n.split("[")[0].rsplit(".", 1)[1] for n in Parametrisation(thesis_circuit(flow), groups).names()
+                         if n.startswith("valve.")}
+    assert cols("theoretical") == {"A_eff"}
+    assert cols("iso1989") == {"A_eff", "b"}
+    assert cols("iso2013") == {"A_eff", "b", "beta"}
+    assert cols("extended") == {"A_eff", "b", "a", "beta"}
+
+
 def test_parametrisation_round_trip_and_bounds(circuit):
     p = Parametrisation(circuit, ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "valve.cd", "valve.u_neutral",
                                   "cylinder.dead_volumes", "friction", "vessel.dead_volume"))

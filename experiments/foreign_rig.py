@@ -34,8 +34,16 @@ after each variant (atomically; a rerun skips finished ones), each recording to
 ``<variant>_<seed>.h5`` (synthetic, says which variant made it), for ``kneeid fit`` or
 ``kneeid diagnose``.
 
-Measured (seed 952, session 47; held-out mean ratio p_vessel / p_A / p_B / x / F, the fitted
-tests' in brackets where they matter):
+Measured (seed 952, session 48, the nominal fit taking the thesis orifice model the fitted
+vessel tests follow, :func:`kneeid.compare.select_flow_model`; held-out mean ratio p_vessel /
+p_A / p_B / x / F, nominal loss): home 1.09 / 1.15 / 1.15 / 1.54 / 1.18, 2 565.8 (unchanged);
+iso_constant 1.08 / 1.13 / 1.10 / 1.37 / 1.14, 2 332.7; theoretical_constant 1.09 / 1.09 / 1.08 /
+1.41 / 1.11, 2 372.2; iso_pugi 1.03 / 1.04 / 1.08 / 1.41 / 1.09, 2 219.0; theoretical_pugi 1.03 /
+1.04 / 1.05 / 1.36 / 1.10, 2 396.5; extended_pugi 1.04 / 1.16 / 1.09 / 1.26 / 1.14, 2 214.0. Each
+rig's own model was chosen (score 1.3-1.5 against 2 460 or more for any other).
+
+Before that choice (session 47: the extended function with a constant Cd always; held-out mean
+ratio p_vessel / p_A / p_B / x / F, the fitted tests' in brackets where they matter):
 
 * home 1.09 / 1.15 / 1.15 / 1.54 / 1.18, nominal loss 2 565.8;
 * specimen 24.98 / 1.50 / 1.29 / 1.67 / 1.89 (fitted 1.05 / 1.11 / 1.04 / 1.18 / 1.04): fitted

@@ -74,7 +74,9 @@ from .signals import cycles_used, moving_average
 #: on the held-back +4 mV offset scenario the nominal fit reached 2 425.0 (held: 9 482.5; the
 #: offset's accepted fit 2 374.8): a shift of the command moves every column of the tables,
 #: and a held column is what makes the shift visible (``experiments/foreign_rig.py``;
-#: README, "Scripts").
+#: README, "Scripts"). That ISO rig is now fitted by its own form instead (the nominal fit
+#: takes the thesis orifice model the vessel tests follow: loss 2 332.7, a held, session 48).
+#: Table columns the chosen flow function does not read are not trained (Parametrisation).
 NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.beta", "friction", "cylinder.dead_volumes", "effects")
 _PIN = 1e12
 #: Most LM iterations of a held-out prediction (window states and the parameters its prior

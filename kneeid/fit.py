@@ -73,7 +73,6 @@ class Parametrisation:
         unknown = set(groups) - set(GROUPS)
         if unknown:
             raise ValueError(f"unknown parameter groups {sorted(unknown)}; choose from {GROUPS}")
-        self.groups = tuple(groups)
         leaves = []
         v = circuit.valve
         open_ = {p: np.asarray(getattr(v, p).A_eff) > 0 for p in PATHS}
@@ -82,6 +81,7 @@ class Parametrisation:
         # ISO 6358 A_eff and b) is not a parameter of the model: it is never trained.
         cols = set(v.flow.table_parameters)
         groups = tuple(g for g in groups if not (g in ("valve.b", "valve.a", "valve.beta") and g[6:] not in cols))
+        self.groups = groups
         for p in PATHS:
             if "valve.A_eff" in groups:
                 leaves.append(_Leaf(f"valve.{p}.A_eff", lambda c, p=p: getattr(c.valve, p).A_eff, "log",

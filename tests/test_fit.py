@@ -26,6 +26,7 @@ def test_parametrisation_trains_only_the_table_columns_the_flow_function_reads()
     assert cols("iso1989") == {"A_eff", "b"}
     assert cols("iso2013") == {"A_eff", "b", "beta"}
     assert cols("extended") == {"A_eff", "b", "a", "beta"}
+    assert Parametrisation(thesis_circuit("iso1989"), groups).groups == ("valve.A_eff", "valve.b", "friction")
 
 
 def test_parametrisation_round_trip_and_bounds(circuit):

@@ -48,8 +48,8 @@ THESIS_MODELS = tuple(f"{f}/{d}" for f in ("extended", "iso1989", "theoretical")
 #: vessel tests of the diagnosis protocols, each rig's true model at 1.3-1.5, the noise): on
 #: kneeid's own rig with a concealed valve effect (null offset 4 mV, leakage 5.7e-12 and
 #: 9e-12 kg/(s Pa)) extended/constant 10.6-35.2 and every other model 561-1.9e5; on rigs
-#: built on another thesis model the default 6.3e4-1.9e5 and the next-best other model 2 460
-#: or more.
+#: built on another thesis model the default 599 (extended with Pugi's Cd) to 1.9e5, the next-best
+#: other model 2 460 or more.
 SELECT_FACTOR = 10.0
 
 

@@ -15,6 +15,7 @@ subclass: pass ``{"name": circuit_with_it}`` as ``models``.
 import csv
 import dataclasses
 import io
+import json
 import time
 from pathlib import Path
 
@@ -54,7 +55,7 @@ SELECT_FACTOR = 10.0
 
 
 def select_flow_model(rec: Recording, test_ids, models=THESIS_MODELS, default: str = "extended/constant",
-                      factor: float = SELECT_FACTOR, log=print) -> tuple[str, Circuit, dict]:
+                      factor: float = SELECT_FACTOR, log=print, cache: Path | None = None) -> tuple[str, Circuit, dict]:
     """Which of the thesis's orifice models the recording's vessel tests ``test_ids`` follow:
     each model (``"flow/discharge"``, its appendix I tables, nothing fitted) simulates the
     tests, and its score is the mean over tests of the mean squared vessel-pressure residual
@@ -62,14 +63,28 @@ def select_flow_model(rec: Recording, test_ids, models=THESIS_MODELS, default: s
     ``default`` is kept unless another model scores ``factor`` times lower: the tables are
     re-identified afterwards, so the choice is of the model's form, and it is only left on
     evidence no concealed effect of the default's form produces (:data:`SELECT_FACTOR`).
-    Returns (name, circuit, name -> score); with no vessel test, the default with no scores."""
+    Returns (name, circuit, name -> score); with no vessel test, the default with no scores.
+    ``cache``: a JSON file of the scores, reused by a rerun on the same tests (their ids and
+    pressure data's sums and lengths), models and default, and rewritten otherwise."""
     ves = [t for t in test_ids if rec.tests[t].configuration == "vessel" and "p_vessel" in rec.tests[t].data]
     make = lambda n: thesis_circuit(*n.split("/"))
     if not ves:
         return default, make(default), {}
+    key = {"tests": {t: [float(np.sum(rec.tests[t].data["p_vessel"])), len(rec.tests[t].data["p_vessel"])] for t in ves},
+           "models": list(dict.fromkeys((default,) + tuple(models))), "default": default}
+    if cache is not None and Path(cache).exists():
+        try:
+            doc = json.loads(Path(cache).read_text())
+        except (OSError, ValueError):
+            doc = {}
+        if doc.get("key") == key:
+            scores = {k: (np.inf if v is None else float(v)) for k, v in doc["scores"].items()}
+            chosen = _choose(scores, default, factor)
+            log(f"  orifice model: {chosen} (scores reused from {cache})")
+            return chosen, make(chosen), scores
     sigma = _sigmas(rec, ves)["p_vessel"]
     scores = {}
-    for name in dict.fromkeys((default,) + tuple(models)):
+    for name in key["models"]:
         try:
             sims = simulate_tests(make(name), rec, ves)
             s = float(np.mean([np.mean(((sims[t]["p_vessel"] - rec.tests[t].data["p_vessel"]) / sigma) ** 2)
@@ -77,11 +92,22 @@ def select_flow_model(rec: Recording, test_ids, models=THESIS_MODELS, default: s
         except Exception:  # noqa: BLE001 - a model whose solve fails does not follow the tests
             s = np.inf
         scores[name] = s if np.isfinite(s) else np.inf
-    best = min(scores, key=scores.get)
-    chosen = best if scores[best] * factor < scores[default] else default
+    chosen = _choose(scores, default, factor)
+    if cache is not None:
+        _write_json(Path(cache), {"key": key, "scores": scores_json(scores), "chosen": chosen})
     log(f"  orifice model: {chosen} (vessel tests' mean squared residual over the noise: "
         + ", ".join(f"{n} {v:.3g}" for n, v in sorted(scores.items(), key=lambda kv: kv[1])) + ")")
     return chosen, make(chosen), scores
+
+
+def _choose(scores: dict, default: str, factor: float) -> str:
+    best = min(scores, key=scores.get)
+    return best if scores[best] * factor < scores[default] else default
+
+
+def scores_json(scores: dict) -> dict:
+    """:func:`select_flow_model`'s scores for JSON: a model whose solve failed (inf) as null."""
+    return {k: (float(v) if np.isfinite(v) else None) for k, v in scores.items()}
 
 
 def groups_for(circuit: Circuit) -> tuple[str, ...]:

@@ -77,7 +77,10 @@ from .signals import cycles_used, moving_average
 #: README, "Scripts"). That ISO rig is now fitted by its own form instead (the nominal fit
 #: takes the thesis orifice model the vessel tests follow: loss 2 332.7, a held, session 48).
 #: Table columns the chosen flow function does not read are not trained (Parametrisation).
-NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.beta", "friction", "cylinder.dead_volumes", "effects")
+#: The stroke places the end stops (a rig whose stops are harder than this model's, or whose
+#: stroke is not the catalogue's, leaves x off wherever the piston rests on them).
+NOMINAL_GROUPS = ("valve.A_eff", "valve.b", "valve.beta", "friction", "cylinder.dead_volumes", "cylinder.stroke",
+                  "effects")
 _PIN = 1e12
 #: Most LM iterations of a held-out prediction (window states and the parameters its prior
 #: frees); it stops where converged. (8 left a nominal control's prediction at 1 820.2 where it
@@ -1152,7 +1155,8 @@ def nominal_fit(rec: Recording, out: Path | None = None, *, max_steps: int = 20,
         # rig's nominal fit stopped at 349 300, 136x its own rig's (session 47).
         from .compare import select_flow_model
 
-        model, circuit, scores = select_flow_model(rec, train, log=log)
+        model, circuit, scores = select_flow_model(rec, train, log=log,
+                                                   cache=out / "orifice_model.json" if out is not None else None)
     else:
         circuit, model = start, f"{start.valve.flow.name}/{start.valve.cd.name}"
     prior_circuit = circuit
@@ -1737,6 +1741,8 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                                      f"extra parameters buy by chance (quasi-likelihood ratio tests at alpha = {alpha:g}).",
                          "parameters": {}})
     conclusion = "+".join(conclusion_effects) if conclusion_effects else "none"
+    from .compare import scores_json
+
     report = {
         "format": "kneeid-diagnosis", "format_version": 1, "recording": rec.path,
         # Extension: the tests cut to their first command cycles (kneeid.signals.first_cycles).
@@ -1747,7 +1753,7 @@ def diagnose(rec: Recording, out: Path | None = None, *, candidates=None, top: i
                      # Extension: the thesis orifice model chosen and every one's score
                      # (kneeid.compare.select_flow_model).
                      "orifice_model": nf.orifice_model,
-                     "orifice_model_scores": {k: (v if np.isfinite(v) else None) for k, v in nf.orifice_scores.items()}},
+                     "orifice_model_scores": scores_json(nf.orifice_scores)},
         "mismatch": mismatch,
         "findings": findings,
         # Extension: the ranking of the other candidates given the accepted one (step 4b).

@@ -30,7 +30,7 @@ from .signals import cycles_used, noise_level
 from .valve import PATHS
 
 GROUPS = ("valve.A_eff", "valve.b", "valve.a", "valve.beta", "valve.cd", "valve.u_neutral", "valve.cracking_pressure",
-          "cylinder.dead_volumes", "friction", "friction.levels", "vessel.dead_volume", "effects")
+          "cylinder.dead_volumes", "cylinder.stroke", "friction", "friction.levels", "vessel.dead_volume", "effects")
 #: Lower bound of the cracking ratio: P_atm / P_supply (Table 4.2, min P_d/P_u).
 A_MIN = P_ATM / 7.0e5
 _FRICTION_FIELDS = ("F_sf", "F_cf", "C_vf", "xdot_s", "delta")
@@ -63,6 +63,14 @@ class _Leaf:
     box: tuple | None = None  # physical (lo, hi) of a "log" leaf, enforced as a box on theta
 
 
+def model_groups(circuit: Circuit, groups) -> tuple:
+    """``groups`` less the table columns the circuit's flow function does not read (Table 4.2:
+    theoretical A_eff only, ISO 6358 A_eff and b): those are not parameters of the model and
+    are never trained."""
+    cols = set(circuit.valve.flow.table_parameters)
+    return tuple(g for g in groups if not (g in ("valve.b", "valve.a", "valve.beta") and g[6:] not in cols))
+
+
 class Parametrisation:
     """Map between a circuit's trained leaves and an unconstrained vector theta."""
 
@@ -77,10 +85,7 @@ class Parametrisation:
         v = circuit.valve
         open_ = {p: np.asarray(getattr(v, p).A_eff) > 0 for p in PATHS}
         table_entries = table_entries or {}
-        # A table column the flow function does not read (Table 4.2: theoretical A_eff only,
-        # ISO 6358 A_eff and b) is not a parameter of the model: it is never trained.
-        cols = set(v.flow.table_parameters)
-        groups = tuple(g for g in groups if not (g in ("valve.b", "valve.a", "valve.beta") and g[6:] not in cols))
+        groups = model_groups(circuit, groups)
         self.groups = groups
         for p in PATHS:
             if "valve.A_eff" in groups:
@@ -105,6 +110,13 @@ class Parametrisation:
         if "cylinder.dead_volumes" in groups:
             leaves.append(_Leaf("cylinder.V_0A", lambda c: c.cylinder.V_0A, "log", np.ones((), bool), 1e-5))
             leaves.append(_Leaf("cylinder.V_0B", lambda c: c.cylinder.V_0B, "log", np.ones((), bool), 1e-5))
+        if "cylinder.stroke" in groups:
+            # Where the piston rests on its end stops (x = +-L/2, Table I.1's 160 mm): a rig's
+            # stroke differs from the catalogue's by its tolerance, and its stops' compliance
+            # from this model's (1e8 N/m, 10 um at 1 kN). With the x sensor's offset the two
+            # place both stops. Held within +-5 mm.
+            leaves.append(_Leaf("cylinder.stroke", lambda c: c.cylinder.stroke, "log", np.ones((), bool), 1.0,
+                                (0.155, 0.165)))
         if "friction" in groups:
             for d in ("positive", "negative"):
                 for f in _FRICTION_FIELDS:
@@ -324,13 +336,15 @@ class WindowBatch:
 def _window_tests(test, window: float | None, min_motion: float):
     """Split a recorded test into sub-tests of ``window`` seconds (None: whole test). Windows
     of the free rod with neither motion nor a command change carry almost no information and
-    are dropped."""
+    are dropped, but for the first at each end of the test's travel: where the piston rests
+    on an end stop it shows where that stop is (the stroke, with the x sensor's offset)."""
     t = test.data["t"]
     if window is None or t[-1] - t[0] <= window * 1.5:
         return [test]
     fs = 1.0 / float(np.median(np.diff(t)))
     n = int(round(window * fs))
     out = []
+    rests = set()
     for k, start in enumerate(range(0, len(t) - n // 2, n)):
         sl = slice(start, min(start + n, len(t)))
         data = {key: v[sl] for key, v in test.data.items()}
@@ -338,7 +352,12 @@ def _window_tests(test, window: float | None, min_motion: float):
             moving = np.ptp(data["x"]) > min_motion
             stepped = "u" in data and np.ptp(data["u"]) > 1e-6
             if not (moving or stepped):
-                continue
+                x_all, x_w = test.data["x"], float(np.mean(data["x"]))
+                end = ("hi" if x_w > np.max(x_all) - min_motion else "lo" if x_w < np.min(x_all) + min_motion
+                       else None)
+                if end is None or end in rests:
+                    continue
+                rests.add(end)
         sub = dataclasses.replace(test, test_id=f"{test.test_id}#{k}", data=data)
         out.append(sub)
     return out
@@ -1405,7 +1424,7 @@ def fit_json(rec: Recording, circuit: Circuit, result_stages: list, metrics_: di
     branch = lambda b: {"F_sf_N": float(b.F_sf), "F_cf_N": float(b.F_cf), "C_vf_Ns_m": float(b.C_vf),
                         "xdot_s_m_s": float(b.xdot_s), "delta": float(b.delta), "epsilon_m_s": float(b.epsilon)}
     all_names = {"valve.Cd", "valve.u_neutral", "valve.tables", "cylinder.V_0A_m3", "cylinder.V_0B_m3",
-                 "cylinder.mass_kg", "cylinder.alpha_in", "cylinder.alpha_ex", "cylinder.alpha", "friction",
+                 "cylinder.mass_kg", "cylinder.stroke_m", "cylinder.alpha_in", "cylinder.alpha_ex", "cylinder.alpha", "friction",
                  "vessel.dead_volume_m3"}
     trained = set()
     if groups_trained & {"valve.A_eff", "valve.b", "valve.a", "valve.beta"}:
@@ -1416,6 +1435,8 @@ def fit_json(rec: Recording, circuit: Circuit, result_stages: list, metrics_: di
         trained.add("valve.u_neutral")
     if "cylinder.dead_volumes" in groups_trained:
         trained |= {"cylinder.V_0A_m3", "cylinder.V_0B_m3"}
+    if "cylinder.stroke" in groups_trained:
+        trained.add("cylinder.stroke_m")
     if "friction" in groups_trained:
         trained.add("friction")
     if "vessel.dead_volume" in groups_trained:
@@ -1430,6 +1451,8 @@ def fit_json(rec: Recording, circuit: Circuit, result_stages: list, metrics_: di
             "valve": {"Cd": float(v.cd.value) if hasattr(v.cd, "value") else None,
                       "u_neutral_V": float(v.u_neutral), "u_grid_V": np.asarray(v.u_grid).tolist(), "tables": tables},
             "cylinder": {"V_0A_m3": float(cyl.V_0A), "V_0B_m3": float(cyl.V_0B), "mass_kg": float(cyl.mass),
+                         # Extension: the stroke the end stops sit at (trained by kneeid fit).
+                         "stroke_m": float(cyl.stroke),
                          "alpha_in": float(circuit.heat.alpha_in), "alpha_ex": float(circuit.heat.alpha_ex),
                          "alpha": float(circuit.heat.alpha)},
             "friction": {"positive": branch(fr.positive), "negative": branch(fr.negative)},
@@ -1480,12 +1503,12 @@ STAGES = {
     "orifice": (("valve.A_eff", "valve.b", "valve.a", "valve.beta"), ("vessel",)),
     # The cylinder tests also inform the table areas at their commands (near neutral, between
     # the orifice tests' levels), which the orifice stage leaves least certain.
-    "cylinder": (("friction", "cylinder.dead_volumes", "valve.A_eff"), ("cylinder_free", "cylinder_fixed")),
+    "cylinder": (("friction", "cylinder.dead_volumes", "cylinder.stroke", "valve.A_eff"), ("cylinder_free", "cylinder_fixed")),
     # a too: the cylinder stage corrects a at near-neutral entries the orifice stage got wrong
     # (perturbed:1: A_exhaust a[22] 0.60 -> 0.83, truth 0.83), and the vessel tests that touch
     # those entries need A_eff, b, a and beta re-fitted together.
     "joint": (("valve.A_eff", "valve.b", "valve.a", "valve.beta", "valve.u_neutral", "friction",
-               "cylinder.dead_volumes"),
+               "cylinder.dead_volumes", "cylinder.stroke"),
               ("vessel", "cylinder_free", "cylinder_fixed")),
 }
 
@@ -1549,15 +1572,15 @@ def run_fit_cli(args):
     if "auto" in (flow, cd):
         # The thesis orifice model the training vessel tests follow (the extended function with
         # a constant Cd unless another fits them far better); the tables are identified after.
-        from .compare import THESIS_MODELS, select_flow_model
+        from .compare import THESIS_MODELS, scores_json, select_flow_model
 
         models = [m for m in THESIS_MODELS if flow in ("auto", m.split("/")[0]) and cd in ("auto", m.split("/")[1])]
         default = f"{'extended' if flow == 'auto' else flow}/{'constant' if cd == 'auto' else cd}"
         t0 = time.time()
-        chosen, circuit, scores = select_flow_model(rec, train, models, default=default)
+        chosen, circuit, scores = select_flow_model(rec, train, models, default=default, cache=out / "orifice_model.json")
         model_stage = {"stage": "orifice_model", "groups": [], "tests": [t for t in train if rec.tests[t].configuration == "vessel"],
                        "iterations": 0, "converged": True, "seconds": time.time() - t0,
-                       "report": {"chosen": chosen, "scores": {k: (v if np.isfinite(v) else None) for k, v in scores.items()}}}
+                       "report": {"chosen": chosen, "scores": scores_json(scores)}}
     else:
         circuit = thesis_circuit(flow, cd)
     if args.start.startswith("perturbed"):
@@ -1621,6 +1644,7 @@ def run_fit_cli(args):
             for p in PATHS:
                 for k in ("b", "a", "beta"):
                     entries.setdefault(f"valve.{p}.{k}", np.zeros(len(circuit.valve.u_grid), bool))
+        groups = model_groups(circuit, groups)
         log(f"stage {stage}: groups {', '.join(groups)} on {len(ids)} tests")
         # The table smoothness prior (and its fill-in of unvisited entries) belongs to the stage
         # that identifies the tables; later stages start from complete tables and must not

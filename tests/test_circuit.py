@@ -384,3 +384,48 @@ def test_window_starts_read_the_recording_through_the_sensors(circuit):
     np.testing.assert_allclose(np.asarray(sim.signals["p_vessel"])[late], recorded[k0:][late], atol=1.0)
     for c in (circuit, eqx.tree_at(lambda c: c.effects, circuit, (SensorOffsets(o_p_vessel=300.0),))):
         np.testing.assert_array_equal(np.asarray(c.sensed_initial("vessel", win, rec)), np.asarray(win.initial))
+
+
+def _independent_rig():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "independent_rig.py"
+    spec = importlib.util.spec_from_file_location("independent_rig", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("test_id, signal, mae_max", [
+    ("orifice_A_charge_7p0", "p_vessel", 5.0),      # measured 0.54 Pa
+    ("fixed_rod_sine_2Hz", "p_A", 15.0),            # 2.8 Pa
+    ("fixed_rod_sine_2Hz", "F", 0.05),              # 0.009 N
+    ("free_rod_sine_2Hz", "p_A", 30.0),             # 8.7 Pa
+    ("free_rod_sine_2Hz", "x", 4e-5),               # 14 um: Eq 4.8's corner, rounded here
+])
+def test_the_circuit_agrees_with_an_independent_implementation_of_chapter_4(circuit, test_id, signal, mae_max):
+    """kneeid's circuit against experiments/independent_rig.py (NumPy, SciPy's LSODA, sharp
+    kinks, hard end stops), written from the thesis apart from the package, on the same
+    protocol with the thesis's parameters. The pressures agree to a few Pa, far inside the
+    sensors' noise (300 Pa on kneeid's rig), so neither carries an error of its own in Eq
+    4.2-4.4, 4.13, 4.19 or 4.20 that the other lacks; x on the 2 Hz free-rod sine agrees to
+    14 um, the rounding of Eq 4.8's corner at epsilon here (a swapped alpha or a missing
+    atmospheric term would be kPa and mm)."""
+    from kneeid.diagnose import simulate_whole
+    from kneeid.protocols import diagnosis_protocols
+    from kneeid.recording import Recording, Test
+
+    ir = _independent_rig()
+    proto = {p.test_id: p for p in diagnosis_protocols()}[test_id]
+    data = ir.simulate(proto, rate_hz=200.0)
+    attrs = {"kind": proto.kind, "configuration": proto.configuration, "channel": proto.channel,
+             "signal": proto.signal, "sample_rate_hz": 200.0, "control_rate_hz": 100.0,
+             "cycles": proto.cycles, "averaged": False}
+    if proto.configuration == "vessel":
+        attrs["vessel_volume_m3"] = 4.0e-4
+    rec = Recording(tests={test_id: Test(test_id, attrs, data)}, rig="independent rig",
+                    provenance="synthetic: experiments/independent_rig.py, noise-free", attrs={})
+    sim = simulate_whole(circuit, rec, [test_id], log=lambda s: None)[test_id]
+    mae = float(np.mean(np.abs(np.asarray(sim[signal]) - data[signal])))
+    assert mae < mae_max, (test_id, signal, mae)

@@ -68,6 +68,28 @@ def test_the_default_orifice_model_is_kept_without_strong_evidence():
     assert select_flow_model(rec, [], log=lambda s: None)[0::2] == ("extended/constant", {})
 
 
+def test_the_orifice_model_choice_is_reused_from_its_cache_only_for_the_same_data(tmp_path, monkeypatch):
+    """A resumed fit or diagnosis does not simulate the models again; changed data, another
+    model list or another default does."""
+    import kneeid.compare as compare
+
+    protos = [p for p in orifice_protocols() if p.test_id == "orifice_A_charge_5p4"]
+    rec = VirtualRig(seed=12, circuit=thesis_circuit("iso1989")).record(protos, output_rate_hz=200.0)
+    cache = tmp_path / "orifice_model.json"
+    first = select_flow_model(rec, list(rec.tests), ("iso1989/constant",), log=lambda s: None, cache=cache)
+    calls = []
+    real = compare.simulate_tests
+    monkeypatch.setattr(compare, "simulate_tests", lambda *a, **k: calls.append(1) or real(*a, **k))
+    again = select_flow_model(rec, list(rec.tests), ("iso1989/constant",), log=lambda s: None, cache=cache)
+    assert calls == [] and again[0] == first[0] == "iso1989/constant" and again[2] == first[2]
+    select_flow_model(rec, list(rec.tests), ("theoretical/constant",), log=lambda s: None, cache=cache)
+    assert len(calls) == 2  # another model list: both simulated
+    tid = next(iter(rec.tests))
+    rec.tests[tid].data["p_vessel"] = rec.tests[tid].data["p_vessel"] + 50.0
+    select_flow_model(rec, list(rec.tests), ("theoretical/constant",), log=lambda s: None, cache=cache)
+    assert len(calls) == 4
+
+
 def test_compare_flow_cli_writes_tables_plots_and_a_consistent_verdict(tmp_path):
     f = _rig_file(tmp_path, "extended", ["orifice_A_charge_5p4", "orifice_A_charge_8p0"], 5)
     out = tmp_path / "cmp"

@@ -451,3 +451,32 @@ def test_relevant_entries_hold_every_nonzero_column_of_a_tests_jacobian(configur
     for k in SIGNALS[configuration]:
         assert scale[list(names).index(f"effects.sensor_offsets.o_{k}")] > 0.0
     assert scale[list(names).index("effects.sensor_offsets.o_p_supply")] > 0.0
+
+
+def test_the_stroke_is_identified_where_the_piston_rests_on_its_end_stops():
+    """A rig whose stroke is 0.6 mm longer than Table I.1's (a catalogue tolerance; or stops
+    harder than the model's): x sits off by 0.3 mm at each stop, 80 noise levels, which the x
+    sensor's offset cannot take up at both ends. Fitted with the offsets, the stroke comes back
+    to within 5 um and x to its noise."""
+    from kneeid.batch import measured
+    from kneeid.effects import SensorOffsets
+    from kneeid.protocols import friction_protocols
+
+    fit_mod = sys.modules["kneeid.fit"]
+    truth = eqx.tree_at(lambda c: c.cylinder.stroke, thesis_circuit(), jnp.asarray(0.1606))
+    protos = [dataclasses.replace(p, duration=4.0) for p in friction_protocols() if p.test_id == "friction_15"]
+    rec = VirtualRig(seed=8, circuit=truth).record(protos, output_rate_hz=200.0)
+    start = eqx.tree_at(lambda c: c.effects, thesis_circuit(), (SensorOffsets(),))
+    tid = "friction_15"
+
+    def mae(c):
+        init = fit_mod.estimate_initial_states(c, rec, [tid], log=lambda s: None)
+        return fit_mod.metrics(rec, fit_mod.simulate_tests(c, rec, [tid], initial_states=init))[tid]["x"]["mae"]
+
+    before = mae(start)
+    res = fit(start, rec, [tid], ("cylinder.stroke", "effects"), max_steps=10, log=lambda s: None)
+    after = mae(res.circuit)
+    floor = np.sqrt(2 / np.pi) * noise_level(measured(rec.tests[tid])["x"])
+    assert float(res.circuit.cylinder.stroke) == pytest.approx(0.1606, abs=5e-6)
+    assert before > 20 * floor and after < 1.3 * floor, (before / floor, after / floor)
+    assert "cylinder.stroke" in res.names

@@ -137,6 +137,7 @@ FREE_GROUPS = {
     "friction positive": (lambda c: list(c.friction.positive.__dict__.values()), 1e-2),
     "friction negative": (lambda c: list(c.friction.negative.__dict__.values()), 1e-2),
     "dead volumes": (lambda c: [c.cylinder.V_0A, c.cylinder.V_0B], 1e-5),
+    "stroke (end-stop positions)": (lambda c: [c.cylinder.stroke], 1e-2),
     "valve tables": (lambda c: [c.valve.A_inlet.A_eff, c.valve.A_exhaust.A_eff, c.valve.B_inlet.A_eff,
                                 c.valve.B_exhaust.A_eff, c.valve.A_inlet.beta, c.valve.B_exhaust.b], 1e-8),
     "neutral command": (lambda c: [c.valve.u_neutral], 1e-2),

@@ -37,6 +37,15 @@ effect), then fits the nominal model as ``kneeid diagnose`` does
 mean MAE of whole-test simulations over the noise MAE sqrt(2 / pi) sigma, the ratio
 ``experiments/foreign_rig.py`` reports. Rows go to ``independent_rig.json`` (atomically).
 :func:`simulate` is also what ``tests/test_circuit.py`` compares kneeid's circuit against.
+
+Measured (seed 953, 1 kHz, extended flow, hard stops; session 49; held-out mean ratio p_vessel /
+p_A / p_B / x / F, fitted tests' in brackets): with the stroke held at Table I.1's 160 mm, 1.08
+/ 1.14 / 1.41 / 2.82 / 1.28 (x 2.12): the piston rests on the hard stops 10 um short of where
+kneeid's 1e8 N/m contact puts it; with the stroke trained (``cylinder.stroke``) and a window at
+rest kept at each end of a test's travel, 1.08 / 1.15 / 1.40 / 1.53 / 1.29 (1.07 / 1.01 / 1.03 /
+1.20 / 1.01), kneeid's own rig's x (1.53). The held-out p_B's worst, 1.97 on the fixed-rod
+square, is a 1 kPa transient after its step to 6.1 V, where the fitted tables extrapolate (with
+the thesis's parameters the two implementations agree on that test within 3 Pa).
 """
 
 import argparse

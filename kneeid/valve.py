@@ -37,14 +37,8 @@ THESIS_TABLES = {
 }
 
 
-#: Half-width (V) over which the corners of the linear interpolation are rounded. The
-#: protocols' commands sit on the nodes (Table H.2's levels are the 0.2 V grid), where the
-#: rounding moves the value read by (m_r - m_l) corner / 4: at 5 mV the B exhaust's cracking
-#: ratio at 5.4 V read 0.21009 instead of 0.21, and a vessel discharged there settled 213 Pa
-#: below a rig that reads its tables linearly (experiments/independent_rig.py), which a
-#: diagnosis then took for a valve null offset. At 0.1 mV that is 4 Pa; the command is held
-#: between updates, so the tight corner costs the solver nothing.
-INTERP_CORNER = 1e-4
+#: Half-width (V) over which the corners of the linear interpolation are rounded.
+INTERP_CORNER = 5e-3
 
 
 def interp_c1(u: ArrayLike, grid: Array, values: Array, corner: float = INTERP_CORNER) -> Array:

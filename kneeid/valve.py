@@ -37,7 +37,12 @@ THESIS_TABLES = {
 }
 
 
-#: Half-width (V) over which the corners of the linear interpolation are rounded.
+#: Half-width (V) over which the corners of the linear interpolation are rounded. Known bias:
+#: the protocols' commands sit on the nodes (Table H.2's levels are the 0.2 V grid), where the
+#: value read is off by (m_r - m_l) corner / 4; the cracking ratio of B's exhaust at 5.4 V
+#: reads 0.21009 for 0.21, and a vessel settles 213 Pa from a rig that reads its tables
+#: linearly (experiments/independent_rig.py). 0.1 mV was tried and reverted (a spool moving
+#: the command through a node then meets a near-kink): see README, independent_rig.
 INTERP_CORNER = 5e-3
 
 

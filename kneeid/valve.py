@@ -37,21 +37,26 @@ THESIS_TABLES = {
 }
 
 
-#: Half-width (V) over which the corners of the linear interpolation are rounded. Known bias:
-#: the protocols' commands sit on the nodes (Table H.2's levels are the 0.2 V grid), where the
-#: value read is off by (m_r - m_l) corner / 4; the cracking ratio of B's exhaust at 5.4 V
-#: reads 0.21009 for 0.21, and a vessel settles 213 Pa from a rig that reads its tables
-#: linearly (experiments/independent_rig.py). 0.1 mV was tried and reverted (a spool moving
-#: the command through a node then meets a near-kink): see README, independent_rig.
+#: Half-width (V) of the band either side of each node over which the linear interpolation's
+#: corner is rounded. The protocols' commands sit on the nodes (Table H.2's levels are the
+#: 0.2 V grid), so the rounding passes through the node values: rounding about the node moved
+#: the value read there by (m_r - m_l) corner / 4, and a vessel settled 213 Pa from a rig that
+#: reads its tables linearly (experiments/independent_rig.py; see README).
 INTERP_CORNER = 5e-3
 
 
 def interp_c1(u: ArrayLike, grid: Array, values: Array, corner: float = INTERP_CORNER) -> Array:
     """Linear interpolation of ``values`` (..., n) on the uniform ``grid`` (n,) (clamped at its
-    ends) with each corner rounded by a quadratic over +-``corner`` around the node, so the
-    result is C1 in ``u`` (and stays linear in ``values``). Away from the nodes it is exact
-    linear interpolation; at a node it differs from the table value by (m_r - m_l) corner / 4.
-    Leading axes of ``values`` are tables read at the same ``u`` (one index computation)."""
+    ends), made C1 in ``u`` by a cubic within +-``corner`` of each node that passes through
+    the node's value with the slope m* = minmod(m_l, m_r) (the smaller of the two segment
+    slopes, zero at an extremum, as in monotone Hermite interpolation, Fritsch & Carlson
+    1980): the side whose slope is m* stays linear, the other is bent by
+    (m* - m) s (s -+ corner)^2 / corner^2. So the table values are read exactly at the
+    nodes, the result is linear more than ``corner`` from any node, stays within its
+    neighbours' values (monotone where the table is: a closed orifice's zero area is not
+    undershot) and its slope within 4/3 of the steeper segment's. Shifting all values by a
+    constant shifts the result by it. Leading axes of ``values`` are tables read at the same
+    ``u`` (one index computation)."""
     u = jnp.asarray(u, dtype=float)
     values = jnp.asarray(values)
     n = grid.shape[0]
@@ -64,9 +69,11 @@ def interp_c1(u: ArrayLike, grid: Array, values: Array, corner: float = INTERP_C
     v_k = values[..., k]
     m_l = jnp.where(k > 0, v_k - values[..., jnp.maximum(k - 1, 0)], 0.0) / du
     m_r = jnp.where(k < n - 1, values[..., jnp.minimum(k + 1, n - 1)] - v_k, 0.0) / du
+    m_star = jnp.where(m_l * m_r > 0.0, jnp.where(jnp.abs(m_l) < jnp.abs(m_r), m_l, m_r), 0.0)
     s = u - grid[k]
-    rounded = v_k + 0.5 * (m_l + m_r) * s + (m_r - m_l) / (4.0 * corner) * (s * s + corner**2)
-    return jnp.where(jnp.abs(s) < corner, rounded, lin)
+    left = s < 0.0
+    bend = jnp.where(left, m_star - m_l, m_star - m_r) / corner**2 * s * (s + jnp.where(left, corner, -corner)) ** 2
+    return lin + jnp.where(jnp.abs(s) < corner, bend, 0.0)
 
 
 class OrificeTable(eqx.Module):

@@ -399,6 +399,7 @@ def _independent_rig():
 
 @pytest.mark.parametrize("test_id, signal, mae_max", [
     ("orifice_A_charge_7p0", "p_vessel", 5.0),      # measured 0.54 Pa
+    ("orifice_B_discharge_5p4", "p_vessel", 30.0),  # a small opening read on a node (was 169 Pa)
     ("fixed_rod_sine_2Hz", "p_A", 15.0),            # 2.8 Pa
     ("fixed_rod_sine_2Hz", "F", 0.05),              # 0.009 N
     ("free_rod_sine_2Hz", "p_A", 30.0),             # 8.7 Pa

@@ -301,12 +301,12 @@ def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_ris
     step) the concealed 0.03 V offset makes the first point better than the null and the walk
     stops once the loss rises (by 0.08 V at the latest, never 0.16 V); a wrong-signed
     score estimate's ray is worse than the null throughout and walks on only while its loss
-    falls (measured: null 2.8e5, probe x 1 1.2e5, x 2 1.2e5 (stop); estimate x 1 3.6e5,
-    x 2 3.0e5, x 4 3.4e5 (stop)); a right-signed estimate of 2 mV, far short, walks on past
-    x 4 while its loss falls (measured: 2.6e5, 2.4e5, 2.0e5, 1.3e5, x 16 5.0e4, x 32 6.4e5
+    falls (measured: null 2.91e5, probe x 1 1.18e5, x 2 1.20e5 (stop); estimate x 1 3.53e5,
+    x 2 2.97e5, x 4 3.42e5 (stop)); a right-signed estimate of 2 mV, far short, walks on past
+    x 4 while its loss falls (measured: 2.8e5, 2.5e5, 2.1e5, 1.3e5, x 16 4.8e4, x 32 6.3e5
     (stop)). The least point bracketed on its ray, one more point at the parabola's vertex
-    lands near the truth (measured: probe x 1.48, 0.0296 V, 6.2e3; estimate x 14.5, 0.0290 V,
-    8.3e3)."""
+    lands near the truth (measured: probe x 1.49, 0.0297 V, 5.8e3; estimate x 14.5, 0.0291 V,
+    7.7e3)."""
     from kneeid import thesis_circuit
     from kneeid.diagnose import _Fitter, _problem, _theta_at, profile_start
     from kneeid.fit import _sigmas
@@ -317,10 +317,13 @@ def test_profile_walks_each_ray_with_held_magnitudes_and_stops_once_the_loss_ris
     rec = VirtualRig(effects={"valve_null_offset": {"offset_V": 0.03}}, seed=8).record(protos, output_rate_hz=200.0)
     ids = list(rec.tests)
     name = "valve_null_offset"
-    # The null is the nominal model fitted (as the diagnosis's control fit is).
+    # The null is the nominal model fitted to convergence (as the diagnosis's control fit is;
+    # 24 steps: after 10 its loss was 1.5x the converged one, and the landscape along the rays
+    # then tells of the unfinished fit, not of the offset).
     nom = _problem(thesis_circuit(), [])
-    th_c, st_c, _, _, _ = _Fitter(nom, rec, ids, _sigmas(rec, ids), 1.0).run(_theta_at(nom, {}), {}, (), 10,
-                                                                                lambda s: None)
+    th_c, st_c, _, _, conv = _Fitter(nom, rec, ids, _sigmas(rec, ids), 1.0).run(_theta_at(nom, {}), {}, (), 40,
+                                                                                   lambda s: None)
+    assert conv
     prob = _problem(nom.param.unpack(th_c, nom.base), [name])
     tr = _Fitter(prob, rec, ids, _sigmas(rec, ids), 1.0)
     wrong = _theta_at(prob, {name: {"offset_V": -0.01}})[prob.effect_slices[name]]

@@ -207,7 +207,11 @@ def test_effect_parameters_are_trainable_leaves(circuit):
 def test_gradient_of_a_candidate_parameter_matches_finite_differences(circuit, name, conf, signal, field):
     from kneeid import SolverSettings
 
-    settings = SolverSettings(rtol=1e-10, atol=1e-10, max_steps=200_000)
+    # The spool sweeps the command through the table nodes, whose bends are C1 only: at 1e-10
+    # the step sequence's noise was 0.4 % of this derivative (AD -1217.2, FD -1208.7), at 1e-12
+    # AD -1211.8 against FD -1212.0 (h = 1e-3, 1e-2 relative: -1212.3).
+    tol = 1e-12 if name == "valve_spool_dynamics" else 1e-10
+    settings = SolverSettings(rtol=tol, atol=tol, max_steps=400_000)
     inp = _inputs(conf)
     cls = LIBRARY[name]
     field = field or next(iter(cls.parameters))

@@ -67,22 +67,33 @@ def test_geometric_model_appendix_G():
     np.testing.assert_allclose(np.asarray(v.B_inlet.A_eff), a[::-1], atol=1e-15)
 
 
-def test_interp_c1_is_linear_off_nodes_and_c1_at_nodes():
+def test_interp_c1_is_linear_off_nodes_exact_at_nodes_and_c1():
     from kneeid.valve import INTERP_CORNER, interp_c1
 
     grid = jnp.linspace(0.0, 10.0, 51)
     vals = jnp.asarray(np.random.default_rng(0).uniform(0, 1, 51))
-    u = jnp.asarray([0.1, 3.33, 7.77, 9.95])
+    c = INTERP_CORNER
+    u = jnp.asarray([0.1, 3.33, 7.77, 9.95, 5.0 + 1.01 * c, 5.0 - 1.01 * c])
     np.testing.assert_allclose(interp_c1(u, grid, vals), jnp.interp(u, grid, vals), rtol=1e-14)
+    # The protocols' commands sit on the nodes: there the table value is read exactly.
+    np.testing.assert_allclose(interp_c1(grid, grid, vals), vals, rtol=0.0, atol=1e-14)
     d = jax.vmap(jax.grad(lambda uu: interp_c1(uu, grid, vals)))
     for node in (0.2, 5.0, 9.8):
-        lo, hi = d(jnp.asarray([node - 1e-9, node + 1e-9]))
-        assert abs(float(lo) - float(hi)) < 1e-5
-    # Deviation at a node is (m_r - m_l) * corner / 4.
-    k = 25
-    m_l = (vals[k] - vals[k - 1]) / 0.2
-    m_r = (vals[k + 1] - vals[k]) / 0.2
-    assert float(interp_c1(5.0, grid, vals)) == pytest.approx(float(vals[k] + (m_r - m_l) * INTERP_CORNER / 4), rel=1e-12)
+        for edge in (node - c, node, node + c):
+            lo, hi = d(jnp.asarray([edge - 1e-9, edge + 1e-9]))
+            assert abs(float(lo) - float(hi)) < 1e-4
+    # At a node the slope is the smaller segment slope when both have one sign, else zero.
+    m = np.diff(np.asarray(vals)) / 0.2
+    for k in (3, 17, 25, 40):
+        want = min(m[k - 1], m[k], key=abs) if m[k - 1] * m[k] > 0 else 0.0
+        assert float(d(jnp.asarray([float(grid[k])]))[0]) == pytest.approx(want, abs=1e-6)
+    # Between a node and its corner's edge the value stays between the neighbours' values.
+    fine = jnp.linspace(0.0, 10.0, 40001)
+    y = np.asarray(jax.vmap(lambda uu: interp_c1(uu, grid, vals))(fine))
+    lo_i = np.clip(np.floor(np.asarray(fine) / 0.2).astype(int), 0, 49)
+    v = np.asarray(vals)
+    assert np.all(y >= np.minimum(v[lo_i], v[lo_i + 1]) - 1e-14)
+    assert np.all(y <= np.maximum(v[lo_i], v[lo_i + 1]) + 1e-14)
 
 
 def test_stacked_tables_and_channel_selection_match_the_single_paths():

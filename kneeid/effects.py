@@ -380,11 +380,11 @@ class PositionDependentFriction(AbstractEffect):
     regimes: ClassVar[tuple] = ("mid-stroke", "near a stroke end")
 
     def friction_scale(self, ctx):
-        from .valve import interp_c1
+        from .valve import interp_c1_rounded
 
         half = 0.5 * ctx["stroke"]
         grid = jnp.linspace(-half, half, self.c.shape[0])
-        return 1.0 + interp_c1(ctx["x"], grid, self.c, corner=0.1 * (grid[1] - grid[0]))
+        return 1.0 + interp_c1_rounded(ctx["x"], grid, self.c, corner=0.1 * (grid[1] - grid[0]))
 
 
 def _second_order_response(a, b, t):

@@ -76,6 +76,29 @@ def interp_c1(u: ArrayLike, grid: Array, values: Array, corner: float = INTERP_C
     return lin + jnp.where(jnp.abs(s) < corner, bend, 0.0)
 
 
+def interp_c1_rounded(u: ArrayLike, grid: Array, values: Array, corner: float) -> Array:
+    """Linear interpolation of ``values`` (..., n) on the uniform ``grid`` (n,) (clamped at its
+    ends) with each corner rounded by a quadratic over +-``corner`` about the node: C1 in ``u``
+    and linear in ``values`` (a weighted sum of C1 hat functions), but off the node's value by
+    (m_r - m_l) corner / 4 at the node. For a table that is a basis expansion (the
+    position-dependent friction's); a table read at its nodes wants :func:`interp_c1`."""
+    u = jnp.asarray(u, dtype=float)
+    values = jnp.asarray(values)
+    n = grid.shape[0]
+    du = grid[1] - grid[0]
+    pos = jnp.clip((u - grid[0]) / du, 0.0, n - 1.0)
+    lo = jnp.clip(jnp.floor(pos).astype(int), 0, n - 2)
+    frac = pos - lo
+    lin = values[..., lo] * (1.0 - frac) + values[..., lo + 1] * frac
+    k = jnp.clip(jnp.round((u - grid[0]) / du).astype(int), 0, n - 1)
+    v_k = values[..., k]
+    m_l = jnp.where(k > 0, v_k - values[..., jnp.maximum(k - 1, 0)], 0.0) / du
+    m_r = jnp.where(k < n - 1, values[..., jnp.minimum(k + 1, n - 1)] - v_k, 0.0) / du
+    s = u - grid[k]
+    rounded = v_k + 0.5 * (m_l + m_r) * s + (m_r - m_l) / (4.0 * corner) * (s * s + corner**2)
+    return jnp.where(jnp.abs(s) < corner, rounded, lin)
+
+
 class OrificeTable(eqx.Module):
     """Lookup tables of one flow path over the command grid: effective area A_eff (m^2),
     critical pressure ratio b, cracking pressure ratio a and subsonic index beta."""

@@ -96,6 +96,31 @@ def test_interp_c1_is_linear_off_nodes_exact_at_nodes_and_c1():
     assert np.all(y <= np.maximum(v[lo_i], v[lo_i + 1]) + 1e-14)
 
 
+def test_interp_c1_rounded_is_linear_in_the_values_and_off_the_node_by_a_quarter_corner():
+    """The position-dependent friction's basis: C1 hat functions, linear in the values (so its
+    score at the null is that of a fixed basis), rounded about each node."""
+    from kneeid.valve import interp_c1_rounded
+
+    grid = jnp.linspace(0.0, 10.0, 51)
+    vals = jnp.asarray(np.random.default_rng(0).uniform(0, 1, 51))
+    c = 5e-3
+    u = jnp.asarray([0.1, 3.33, 7.77, 9.95])
+    np.testing.assert_allclose(interp_c1_rounded(u, grid, vals, c), jnp.interp(u, grid, vals), rtol=1e-14)
+    d = jax.vmap(jax.grad(lambda uu: interp_c1_rounded(uu, grid, vals, c)))
+    for node in (0.2, 5.0, 9.8):
+        lo, hi = d(jnp.asarray([node - 1e-9, node + 1e-9]))
+        assert abs(float(lo) - float(hi)) < 1e-5
+    k = 25
+    m_l = (vals[k] - vals[k - 1]) / 0.2
+    m_r = (vals[k + 1] - vals[k]) / 0.2
+    assert float(interp_c1_rounded(5.0, grid, vals, c)) == pytest.approx(float(vals[k] + (m_r - m_l) * c / 4), rel=1e-12)
+    other = jnp.asarray(np.random.default_rng(1).uniform(0, 1, 51))
+    for uu in (4.998, 5.0, 5.003):
+        both = interp_c1_rounded(uu, grid, 2.0 * vals - 3.0 * other, c)
+        assert float(both) == pytest.approx(float(2.0 * interp_c1_rounded(uu, grid, vals, c)
+                                                  - 3.0 * interp_c1_rounded(uu, grid, other, c)), rel=1e-12)
+
+
 def test_stacked_tables_and_channel_selection_match_the_single_paths():
     """``interp_c1`` reads stacked tables at one index computation; ``channel_flows`` with a
     traced channel selects that channel's tables before evaluating two flows. Both must give

@@ -38,7 +38,7 @@ THESIS_TABLES = {
 
 
 #: Half-width (V) of the band either side of each node over which the linear interpolation's
-#: corner is rounded. The protocols' commands sit on the nodes (Table H.2's levels are the
+#: corner is bent. The protocols' commands sit on the nodes (Table H.2's levels are the
 #: 0.2 V grid), so the rounding passes through the node values: rounding about the node moved
 #: the value read there by (m_r - m_l) corner / 4, and a vessel settled 213 Pa from a rig that
 #: reads its tables linearly (experiments/independent_rig.py; see README).
@@ -47,24 +47,23 @@ INTERP_CORNER = 5e-3
 
 def interp_c1(u: ArrayLike, grid: Array, values: Array, corner: float = INTERP_CORNER) -> Array:
     """Linear interpolation of ``values`` (..., n) on the uniform ``grid`` (n,) (clamped at its
-    ends), made C1 in ``u`` by a cubic within +-``corner`` of each node that passes through
-    the node's value with the slope m* = minmod(m_l, m_r) (the smaller of the two segment
-    slopes, zero at an extremum, as in monotone Hermite interpolation, Fritsch & Carlson
-    1980): the side whose slope is m* stays linear, the other is bent by
-    (m* - m) s (s -+ corner)^2 / corner^2. So the table values are read exactly at the
-    nodes, the result is linear more than ``corner`` from any node, stays within its
-    neighbours' values (monotone where the table is: a closed orifice's zero area is not
-    undershot) and its slope within 4/3 of the steeper segment's. Shifting all values by a
-    constant shifts the result by it. Leading axes of ``values`` are tables read at the same
-    ``u`` (one index computation)."""
+    ends), made C2 in ``u`` by bending it within +-``corner`` of each node so that it passes
+    through the node's value with the slope m* = minmod(m_l, m_r) (the smaller of the two
+    segment slopes, zero at an extremum, as in monotone Hermite interpolation, Fritsch &
+    Carlson 1980) and no curvature: the side whose slope is m* stays linear, the other is bent
+    by (m* - m) corner q(|s| / corner) sign(s), q(z) = z (1 - z)^3 (1 + 3 z) (q'(0) = 1,
+    q''(0) = 0, q = q' = q'' = 0 at z = 1). So the table values are read exactly at the
+    nodes (where the protocols' commands sit), the result is linear more than ``corner`` from
+    any node, stays within its neighbours' values (monotone where the table is: a closed
+    orifice's zero area is not undershot) and its slope within 1.52x the steeper segment's.
+    A constant added to every value is added to the result. Leading axes of ``values`` are
+    tables read at the same ``u`` (one index computation)."""
     u = jnp.asarray(u, dtype=float)
     values = jnp.asarray(values)
     n = grid.shape[0]
     du = grid[1] - grid[0]
-    pos = jnp.clip((u - grid[0]) / du, 0.0, n - 1.0)
-    lo = jnp.clip(jnp.floor(pos).astype(int), 0, n - 2)
-    frac = pos - lo
-    lin = values[..., lo] * (1.0 - frac) + values[..., lo + 1] * frac
+    # Everything from the nearest node k and s = u - u_k, so that the segment read (left for
+    # s < 0) and the side bent agree even where rounding puts u a hair off the node.
     k = jnp.clip(jnp.round((u - grid[0]) / du).astype(int), 0, n - 1)
     v_k = values[..., k]
     m_l = jnp.where(k > 0, v_k - values[..., jnp.maximum(k - 1, 0)], 0.0) / du
@@ -72,8 +71,10 @@ def interp_c1(u: ArrayLike, grid: Array, values: Array, corner: float = INTERP_C
     m_star = jnp.where(m_l * m_r > 0.0, jnp.where(jnp.abs(m_l) < jnp.abs(m_r), m_l, m_r), 0.0)
     s = u - grid[k]
     left = s < 0.0
-    bend = jnp.where(left, m_star - m_l, m_star - m_r) / corner**2 * s * (s + jnp.where(left, corner, -corner)) ** 2
-    return lin + jnp.where(jnp.abs(s) < corner, bend, 0.0)
+    lin = v_k + s * jnp.where(left, m_l, m_r)  # beyond the grid's ends that slope is zero
+    z = jnp.minimum(jnp.where(left, -s, s) / corner, 1.0)  # |s| / corner, slope 1 at s = 0
+    q = z * (1.0 - z) ** 3 * (1.0 + 3.0 * z)
+    return lin + jnp.where(left, m_l - m_star, m_star - m_r) * corner * q
 
 
 def interp_c1_rounded(u: ArrayLike, grid: Array, values: Array, corner: float) -> Array:

@@ -87,11 +87,14 @@ def test_map_tests_solves_narrow_batches_one_by_one_and_wide_ones_vectorised():
     n_vmap = jax.jit(jax.vmap(member, in_axes=(None, 0))).lower(c, batch).as_text().count("stablehlo.while")
     for width, mapped in ((4, True), (3, False)):  # 3 members: lax.map below 4, vmap from 3
         f = jax.jit(map_tests(member, vectorise_from=width))
-        np.testing.assert_allclose(np.asarray(f(c, batch)), single, rtol=1e-9, atol=1e-3)  # Pa (float rounding)
+        # Float rounding, and a step whose error ratio sits at 1 accepted in one solve and
+        # rejected in the other: the solution then moves within the solver's rtol (1e-6);
+        # measured 1.3e-8 at one sample of 180. A mixed-up member would be 1e5 Pa.
+        np.testing.assert_allclose(np.asarray(f(c, batch)), single, rtol=1e-7, atol=1e-3)
         # lax.map is a scan, one loop more around the solver's
         assert f.lower(c, batch).as_text().count("stablehlo.while") == n_vmap + mapped
     one = jax.tree_util.tree_map(lambda x: x[1:2], batch)  # one member: the member's own solve
-    np.testing.assert_allclose(np.asarray(jax.jit(map_tests(member))(c, one)), single[1:2], rtol=1e-9, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(jax.jit(map_tests(member))(c, one)), single[1:2], rtol=1e-7, atol=1e-3)
 
 FREE_ROD = textwrap.dedent("""
     import sys

@@ -398,12 +398,12 @@ def _independent_rig():
 
 
 @pytest.mark.parametrize("test_id, signal, mae_max", [
-    ("orifice_A_charge_7p0", "p_vessel", 5.0),      # measured 0.54 Pa
-    ("orifice_B_discharge_5p4", "p_vessel", 30.0),  # a small opening read on a node (was 169 Pa)
+    ("orifice_A_charge_7p0", "p_vessel", 5.0),      # measured 0.30 Pa
+    ("orifice_B_discharge_5p4", "p_vessel", 30.0),  # 1.4 Pa: a small opening read on a node
     ("fixed_rod_sine_2Hz", "p_A", 15.0),            # 2.8 Pa
     ("fixed_rod_sine_2Hz", "F", 0.05),              # 0.009 N
-    ("free_rod_sine_2Hz", "p_A", 30.0),             # 8.7 Pa
-    ("free_rod_sine_2Hz", "x", 4e-5),               # 14 um: Eq 4.8's corner, rounded here
+    ("free_rod_sine_2Hz", "p_A", 30.0),             # 5.9 Pa
+    ("free_rod_sine_2Hz", "x", 4e-5),               # 13 um: Eq 4.8's corner, rounded here
 ])
 def test_the_circuit_agrees_with_an_independent_implementation_of_chapter_4(circuit, test_id, signal, mae_max):
     """kneeid's circuit against experiments/independent_rig.py (NumPy, SciPy's LSODA, sharp
@@ -411,8 +411,10 @@ def test_the_circuit_agrees_with_an_independent_implementation_of_chapter_4(circ
     protocol with the thesis's parameters. The pressures agree to a few Pa, far inside the
     sensors' noise (300 Pa on kneeid's rig), so neither carries an error of its own in Eq
     4.2-4.4, 4.13, 4.19 or 4.20 that the other lacks; x on the 2 Hz free-rod sine agrees to
-    14 um, the rounding of Eq 4.8's corner at epsilon here (a swapped alpha or a missing
-    atmospheric term would be kPa and mm)."""
+    13 um, the rounding of Eq 4.8's corner at epsilon here (a swapped alpha or a missing
+    atmospheric term would be kPa and mm). The small-opening discharge holds the command on
+    a table node (5.4 V), where the tables must be read at their values: the corners rounded
+    about the nodes read B exhaust's a there as 0.21009 and settled 213 Pa off (MAE 169 Pa)."""
     from kneeid.diagnose import simulate_whole
     from kneeid.protocols import diagnosis_protocols
     from kneeid.recording import Recording, Test

@@ -81,8 +81,8 @@ def test_valve_interpolation_stays_in_range_with_finite_bounded_slope(values, u)
     tol = 1e-15 * max(values.max(), 1e-30)
     assert values.min() - tol <= y <= values.max() + tol
     du = float(jax.grad(lambda uu: interp_c1(uu, grid, jnp.asarray(values)))(u))
-    # The bend on the steeper side of a node overshoots its slope by at most a third of the change.
-    assert np.isfinite(du) and abs(du) <= 4 / 3 * np.max(np.abs(slopes), initial=0.0) * (1 + 1e-9) + 1e-18
+    # The bend on the steeper side of a node overshoots its slope by at most 0.512 of the change.
+    assert np.isfinite(du) and abs(du) <= 1.52 * np.max(np.abs(slopes), initial=0.0) * (1 + 1e-9) + 1e-18
     # A constant added to every value is added to the result: the value gradient sums to 1.
     dv = np.asarray(jax.grad(lambda vv: interp_c1(u, grid, vv))(jnp.asarray(values)))
     assert abs(dv.sum() - 1.0) < 1e-9 and np.all(np.isfinite(dv))

@@ -67,7 +67,7 @@ def test_geometric_model_appendix_G():
     np.testing.assert_allclose(np.asarray(v.B_inlet.A_eff), a[::-1], atol=1e-15)
 
 
-def test_interp_c1_is_linear_off_nodes_exact_at_nodes_and_c1():
+def test_interp_c1_is_linear_off_nodes_exact_at_nodes_and_c2():
     from kneeid.valve import INTERP_CORNER, interp_c1
 
     grid = jnp.linspace(0.0, 10.0, 51)
@@ -78,15 +78,23 @@ def test_interp_c1_is_linear_off_nodes_exact_at_nodes_and_c1():
     # The protocols' commands sit on the nodes: there the table value is read exactly.
     np.testing.assert_allclose(interp_c1(grid, grid, vals), vals, rtol=0.0, atol=1e-14)
     d = jax.vmap(jax.grad(lambda uu: interp_c1(uu, grid, vals)))
+    d2 = jax.vmap(jax.grad(jax.grad(lambda uu: interp_c1(uu, grid, vals))))
     for node in (0.2, 5.0, 9.8):
-        for edge in (node - c, node, node + c):
+        for edge in (node - c, node, node + c):  # C2: slope and curvature continuous
             lo, hi = d(jnp.asarray([edge - 1e-9, edge + 1e-9]))
             assert abs(float(lo) - float(hi)) < 1e-4
+            lo, hi = d2(jnp.asarray([edge - 1e-9, edge + 1e-9]))
+            assert abs(float(lo) - float(hi)) < 1e-2 * (1.0 + abs(float(lo)))
     # At a node the slope is the smaller segment slope when both have one sign, else zero.
     m = np.diff(np.asarray(vals)) / 0.2
     for k in (3, 17, 25, 40):
         want = min(m[k - 1], m[k], key=abs) if m[k - 1] * m[k] > 0 else 0.0
         assert float(d(jnp.asarray([float(grid[k])]))[0]) == pytest.approx(want, abs=1e-6)
+    # A hair off a node (5.6 / 0.2 rounds to 27.999999999999996), the slope read is still m*:
+    # the segment and the side bent are chosen from the same offset from the nearest node.
+    for uu in (np.nextafter(5.6, 0.0), 5.6, np.nextafter(5.6, 10.0)):
+        want = min(m[27], m[28], key=abs) if m[27] * m[28] > 0 else 0.0
+        assert float(d(jnp.asarray([uu]))[0]) == pytest.approx(want, abs=1e-6)
     # Between a node and its corner's edge the value stays between the neighbours' values.
     fine = jnp.linspace(0.0, 10.0, 40001)
     y = np.asarray(jax.vmap(lambda uu: interp_c1(uu, grid, vals))(fine))

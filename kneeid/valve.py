@@ -3,7 +3,8 @@
 Each of the four flow paths (channel A or B, inlet from the supply or exhaust to the
 atmosphere) is an orifice whose parameters A_eff, b, a and beta are lookup tables over the
 command u (0-10 V, 0.2 V grid), linearly interpolated in u as in the thesis's Simulink
-lookup tables (section 4.4.2). The tables are trainable arrays.
+lookup tables (section 4.4.2), bent within +-5 mV of each node for smoothness but read
+exactly at the nodes (:func:`interp_c1`). The tables are trainable arrays.
 
 Orientation (Table I.3): u < 5 V connects B to the supply and A to the exhaust; u > 5 V
 connects A to the supply and B to the exhaust.

@@ -117,8 +117,11 @@ def test_whole_loops_are_compiled_whole_and_simulate_as_the_kernel_sequence(tmp_
     """use_cpu_cores (tests/conftest.py, the entry points) has XLA compile the solver's while
     loop as one function: no while instruction is left in the compiled entry computation. The
     free rod's 1.5 s sine then simulates as with the loop run kernel by kernel (a subprocess
-    with the option off) to solver rounding: pressures within 1 Pa, position within 1 um (here
-    they were identical to the last bit)."""
+    with the option off) to the solver's accuracy: the two compilations round differently, a
+    step accepted in one can be rejected in the other, and the rod's break-away then shifts a
+    little. Measured: 9.4 Pa and 0.7 um apart, the whole loop 0.58 Pa and the kernel sequence
+    9.3 Pa from a solve at rtol 1e-10 (identical to the last bit with the tables' corners
+    rounded about the nodes, before session 50). A loop miscompiled would be kPa and mm."""
     import re
 
     import jax
@@ -147,4 +150,4 @@ def test_whole_loops_are_compiled_whole_and_simulate_as_the_kernel_sequence(tmp_
     assert loops[0] == 0 and loops[1] >= 1
     a, b = np.load(whole), np.load(kernels)
     assert np.ptp(a[2]) > 0.02  # the rod moved
-    assert np.max(np.abs(a[:2] - b[:2])) < 1.0 and np.max(np.abs(a[2] - b[2])) < 1e-6
+    assert np.max(np.abs(a[:2] - b[:2])) < 30.0 and np.max(np.abs(a[2] - b[2])) < 5e-6

@@ -402,8 +402,8 @@ def _independent_rig():
     ("orifice_B_discharge_5p4", "p_vessel", 30.0),  # 1.4 Pa: a small opening read on a node
     ("fixed_rod_sine_2Hz", "p_A", 15.0),            # 2.8 Pa
     ("fixed_rod_sine_2Hz", "F", 0.05),              # 0.009 N
-    ("free_rod_sine_2Hz", "p_A", 30.0),             # 5.9 Pa
-    ("free_rod_sine_2Hz", "x", 4e-5),               # 13 um: Eq 4.8's corner, rounded here
+    ("free_rod_sine_2Hz", "p_A", 30.0),             # 6.6 Pa
+    ("free_rod_sine_2Hz", "x", 4e-5),               # 17 um: Eq 4.8's corner, rounded here
 ])
 def test_the_circuit_agrees_with_an_independent_implementation_of_chapter_4(circuit, test_id, signal, mae_max):
     """kneeid's circuit against experiments/independent_rig.py (NumPy, SciPy's LSODA, sharp
@@ -411,7 +411,7 @@ def test_the_circuit_agrees_with_an_independent_implementation_of_chapter_4(circ
     protocol with the thesis's parameters. The pressures agree to a few Pa, far inside the
     sensors' noise (300 Pa on kneeid's rig), so neither carries an error of its own in Eq
     4.2-4.4, 4.13, 4.19 or 4.20 that the other lacks; x on the 2 Hz free-rod sine agrees to
-    13 um, the rounding of Eq 4.8's corner at epsilon here (a swapped alpha or a missing
+    17 um, the rounding of Eq 4.8's corner at epsilon here (a swapped alpha or a missing
     atmospheric term would be kPa and mm). The small-opening discharge holds the command on
     a table node (5.4 V), where the tables must be read at their values: the corners rounded
     about the nodes read B exhaust's a there as 0.21009 and settled 213 Pa off (MAE 169 Pa)."""

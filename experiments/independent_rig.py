@@ -46,11 +46,11 @@ rest kept at each end of a test's travel, 1.08 / 1.15 / 1.40 / 1.53 / 1.29 (1.07
 1.20 / 1.01), kneeid's own rig's x (1.53). The held-out p_B's worst, 1.97 on the fixed-rod
 square, is a 1 kPa transient after its step to 6.1 V, where the fitted tables extrapolate (with
 the thesis's parameters the two implementations agree on that test within 3 Pa). kneeid's
-table corners are rounded over +-5 mV about each node (``kneeid.valve.INTERP_CORNER``), and the
-protocols' commands sit on the nodes: the cracking ratio read there is off (0.21009 for 0.21
-at 5.4 V), a small-opening vessel settles 213 Pa from this rig's, and this rig's clean 200 Hz
-recording was diagnosed as a valve null offset. At 0.1 mV (tried, then reverted for three
-failing tests): 1.03 / 1.27 / 1.32 / 1.66 / 1.43 (1.01 / 1.02 / 1.04 / 1.28 / 1.01).
+table corners were rounded over +-5 mV about each node, and the protocols' commands sit on the
+nodes: the cracking ratio read there was off (0.21009 for 0.21 at 5.4 V), a small-opening
+vessel settled 213 Pa from this rig's, and this rig's clean 200 Hz recording was diagnosed as
+a valve null offset. Since session 50 ``kneeid.valve.interp_c1`` bends the corners beside the
+node, through its value (that vessel: 1.4 Pa MAE from this rig's, was 169).
 """
 
 import argparse

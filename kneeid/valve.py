@@ -46,6 +46,24 @@ THESIS_TABLES = {
 INTERP_CORNER = 5e-3
 
 
+def _nearest_node(u, grid, values):
+    """Offset s = u - u_k from the nearest node k of the uniform ``grid``, the value there and
+    the slopes of the segments left and right of it (zero beyond the grid's ends), and the
+    linear interpolation v_k + s m (m = m_l for s < 0, else m_r). Everything is taken from k
+    and s, so that the segment read and the side of the node agree even where rounding puts
+    u a hair off the node (5.6 / 0.2 = 27.999999999999996)."""
+    u = jnp.asarray(u, dtype=float)
+    values = jnp.asarray(values)
+    n = grid.shape[0]
+    du = grid[1] - grid[0]
+    k = jnp.clip(jnp.round((u - grid[0]) / du).astype(int), 0, n - 1)
+    v_k = values[..., k]
+    m_l = jnp.where(k > 0, v_k - values[..., jnp.maximum(k - 1, 0)], 0.0) / du
+    m_r = jnp.where(k < n - 1, values[..., jnp.minimum(k + 1, n - 1)] - v_k, 0.0) / du
+    s = u - grid[k]
+    return s, v_k, m_l, m_r, v_k + s * jnp.where(s < 0.0, m_l, m_r)
+
+
 def interp_c1(u: ArrayLike, grid: Array, values: Array, corner: float = INTERP_CORNER) -> Array:
     """Linear interpolation of ``values`` (..., n) on the uniform ``grid`` (n,) (clamped at its
     ends), made C2 in ``u`` by bending it within +-``corner`` of each node so that it passes
@@ -59,20 +77,9 @@ def interp_c1(u: ArrayLike, grid: Array, values: Array, corner: float = INTERP_C
     orifice's zero area is not undershot) and its slope within 1.52x the steeper segment's.
     A constant added to every value is added to the result. Leading axes of ``values`` are
     tables read at the same ``u`` (one index computation)."""
-    u = jnp.asarray(u, dtype=float)
-    values = jnp.asarray(values)
-    n = grid.shape[0]
-    du = grid[1] - grid[0]
-    # Everything from the nearest node k and s = u - u_k, so that the segment read (left for
-    # s < 0) and the side bent agree even where rounding puts u a hair off the node.
-    k = jnp.clip(jnp.round((u - grid[0]) / du).astype(int), 0, n - 1)
-    v_k = values[..., k]
-    m_l = jnp.where(k > 0, v_k - values[..., jnp.maximum(k - 1, 0)], 0.0) / du
-    m_r = jnp.where(k < n - 1, values[..., jnp.minimum(k + 1, n - 1)] - v_k, 0.0) / du
+    s, _, m_l, m_r, lin = _nearest_node(u, grid, values)
     m_star = jnp.where(m_l * m_r > 0.0, jnp.where(jnp.abs(m_l) < jnp.abs(m_r), m_l, m_r), 0.0)
-    s = u - grid[k]
     left = s < 0.0
-    lin = v_k + s * jnp.where(left, m_l, m_r)  # beyond the grid's ends that slope is zero
     z = jnp.minimum(jnp.where(left, -s, s) / corner, 1.0)  # |s| / corner, slope 1 at s = 0
     q = z * (1.0 - z) ** 3 * (1.0 + 3.0 * z)
     return lin + jnp.where(left, m_l - m_star, m_star - m_r) * corner * q
@@ -84,19 +91,7 @@ def interp_c1_rounded(u: ArrayLike, grid: Array, values: Array, corner: float) -
     and linear in ``values`` (a weighted sum of C1 hat functions), but off the node's value by
     (m_r - m_l) corner / 4 at the node. For a table that is a basis expansion (the
     position-dependent friction's); a table read at its nodes wants :func:`interp_c1`."""
-    u = jnp.asarray(u, dtype=float)
-    values = jnp.asarray(values)
-    n = grid.shape[0]
-    du = grid[1] - grid[0]
-    pos = jnp.clip((u - grid[0]) / du, 0.0, n - 1.0)
-    lo = jnp.clip(jnp.floor(pos).astype(int), 0, n - 2)
-    frac = pos - lo
-    lin = values[..., lo] * (1.0 - frac) + values[..., lo + 1] * frac
-    k = jnp.clip(jnp.round((u - grid[0]) / du).astype(int), 0, n - 1)
-    v_k = values[..., k]
-    m_l = jnp.where(k > 0, v_k - values[..., jnp.maximum(k - 1, 0)], 0.0) / du
-    m_r = jnp.where(k < n - 1, values[..., jnp.minimum(k + 1, n - 1)] - v_k, 0.0) / du
-    s = u - grid[k]
+    s, v_k, m_l, m_r, lin = _nearest_node(u, grid, values)
     rounded = v_k + 0.5 * (m_l + m_r) * s + (m_r - m_l) / (4.0 * corner) * (s * s + corner**2)
     return jnp.where(jnp.abs(s) < corner, rounded, lin)
 
@@ -111,8 +106,8 @@ class OrificeTable(eqx.Module):
     beta: Array
 
     def at(self, u: ArrayLike, u_grid: Array) -> tuple[Array, Array, Array, Array]:
-        """Parameters at command ``u`` (V): linear interpolation with C1-rounded corners
-        (:func:`interp_c1`), clamped at the grid ends."""
+        """Parameters at command ``u`` (V): linear interpolation, exact at the nodes and bent
+        beside them to C2 (:func:`interp_c1`), clamped at the grid ends."""
         out = interp_c1(u, u_grid, jnp.stack([self.A_eff, self.b, self.a, self.beta]))
         return out[0], out[1], out[2], out[3]
 

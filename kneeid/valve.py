@@ -40,7 +40,7 @@ THESIS_TABLES = {
 
 #: Half-width (V) of the band either side of each node over which the linear interpolation's
 #: corner is bent. The protocols' commands sit on the nodes (Table H.2's levels are the
-#: 0.2 V grid), so the rounding passes through the node values: rounding about the node moved
+#: 0.2 V grid), so the bend passes through the node values: rounding about the node moved
 #: the value read there by (m_r - m_l) corner / 4, and a vessel settled 213 Pa from a rig that
 #: reads its tables linearly (experiments/independent_rig.py; see README).
 INTERP_CORNER = 5e-3

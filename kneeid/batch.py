@@ -2,11 +2,13 @@
 
 :func:`inputs_from_test` turns one recorded :class:`~kneeid.recording.Test` into
 :class:`~kneeid.circuit.TestInputs`: the command reconstructed as held at the control rate
-(zero-order hold, the median of the samples in each period), the supply pressure lightly
-smoothed (moving average over one control period), the initial state from the first samples,
+(zero-order hold, the median of the samples in each period), the supply pressure with its
+noise removed (:func:`supply_estimate`), the initial state from the first samples,
 tube volume and delay from the test's tube attributes. :func:`stack` pads tests of one
 configuration to a common length and stacks them; the returned mask marks real samples.
 """
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +17,7 @@ import numpy as np
 from .circuit import SIGNALS, TestInputs, make_inputs
 from .gas import P_ATM
 from .recording import Test
-from .signals import moving_average
+from .signals import wavelet_denoise
 from .tube import transport_delay, tube_volume
 
 
@@ -38,6 +40,42 @@ def held_command(t: np.ndarray, u: np.ndarray, control_rate_hz: float) -> tuple[
     return origin + np.arange(n) * period, u_hold
 
 
+#: The attribute of a test whose ``p_supply`` already is :func:`supply_estimate`'s (a window
+#: cut from a whole test: estimated over the whole test, then cut).
+SUPPLY_ESTIMATED = "p_supply_estimated"
+
+
+def supply_estimate(test: Test) -> np.ndarray | None:
+    """The supply pressure (Pa) the model is fed: the recorded ``p_supply`` denoised
+    (:func:`kneeid.signals.wavelet_denoise`), or as it is where :data:`SUPPLY_ESTIMATED` says
+    it already was; None without one.
+
+    Not a moving average: the valve's inlet path closes at the cracking ratio, r = a (Eq 4.19),
+    so a chamber held against the supply through a small opening fills to a p_s and follows
+    every upward excursion of p_s but no downward one. Fed the supply with its noise, a
+    model's resting chamber ratchets up on the noise peaks: on a rig with a constant 7 bar
+    supply and 200 Pa of sensor noise, recorded at 200 Hz and averaged over one control
+    period (3 samples) as before, the friction tests' resting chambers sat up to 247 Pa
+    above the same model fed the constant, and x was 4.4 um off (median MAE); denoised, 14 Pa
+    and 0.2 um. Real changes of the supply (a regulator's ripple, a sag under the valve's
+    draw) stand out of the noise and are kept."""
+    d = test.data
+    if "p_supply" not in d:
+        return None
+    if test.attrs.get(SUPPLY_ESTIMATED):
+        return np.asarray(d["p_supply"], dtype=float)
+    return wavelet_denoise(d["p_supply"])
+
+
+def with_supply_estimate(test: Test) -> Test:
+    """``test`` with its ``p_supply`` replaced by :func:`supply_estimate`'s, marked so, for
+    cutting into windows (a copy; ``test`` is not changed)."""
+    if "p_supply" not in test.data or test.attrs.get(SUPPLY_ESTIMATED):
+        return test
+    return dataclasses.replace(test, attrs={**test.attrs, SUPPLY_ESTIMATED: True},
+                               data={**test.data, "p_supply": supply_estimate(test)})
+
+
 def inputs_from_test(test: Test) -> TestInputs:
     """Simulation inputs for one recorded test (any configuration)."""
     a, d = test.attrs, test.data
@@ -49,8 +87,7 @@ def inputs_from_test(test: Test) -> TestInputs:
         t_hold, u_hold = held_command(t, d["u"], fc)
     else:
         t_hold, u_hold = np.array([t[0]]), np.array([5.0])
-    smooth = max(1, int(round(fs / fc)))
-    p_supply = moving_average(d["p_supply"], smooth) if "p_supply" in d else None
+    p_supply = supply_estimate(test)
     first = lambda name, default: float(d[name][0]) if name in d else default
     if conf == "vessel":
         initial = [first("p_vessel", P_ATM), P_ATM, 0.0]

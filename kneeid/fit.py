@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .batch import inputs_from_test, map_tests, measured, over_devices, stack
+from .batch import inputs_from_test, map_tests, measured, over_devices, stack, with_supply_estimate
 from .circuit import SIGNALS, Circuit, SolverSettings, TestInputs, simulate_sensitivities
 from .gas import P_ATM, P_CR
 from .recording import Recording
@@ -338,6 +338,7 @@ def _window_tests(test, window: float | None, min_motion: float):
     of the free rod with neither motion nor a command change carry almost no information and
     are dropped, but for the first at each end of the test's travel: where the piston rests
     on an end stop it shows where that stop is (the stroke, with the x sensor's offset)."""
+    test = with_supply_estimate(test)
     t = test.data["t"]
     if window is None or t[-1] - t[0] <= window * 1.5:
         return [test]
@@ -588,7 +589,7 @@ def estimate_initial_states(circuit: Circuit, rec: Recording, test_ids, horizon:
         n_loc = _N_STATES[conf]
         subs, sig_rows = [], []
         for tid in ids:
-            test = rec.tests[tid]
+            test = with_supply_estimate(rec.tests[tid])
             t = test.data["t"]
             n = max(2, int(np.searchsorted(t, t[0] + horizon)))
             subs.append(dataclasses.replace(test, test_id=f"{tid}#init", data={k: v[:n] for k, v in test.data.items()}))

@@ -1,8 +1,12 @@
 """Signal tools the thesis relies on (sections 4.3.3, 4.4.1): cyclic averaging, moving-average
-smoothing, derivatives, charge/discharge phases and mid-stroke constant-velocity windows.
+smoothing, derivatives, charge/discharge phases and mid-stroke constant-velocity windows; and
+wavelet denoising of a measured model input (:func:`wavelet_denoise`).
 Plain NumPy: these prepare data, they are not differentiated through."""
 
 import dataclasses
+import functools
+
+import math
 
 import numpy as np
 
@@ -25,6 +29,76 @@ def moving_average(y: np.ndarray, window: int) -> np.ndarray:
     lo = np.clip(idx - k, 0, len(y))
     hi = np.clip(idx + k + 1, 0, len(y))
     return (c[hi] - c[lo]) / (hi - lo)
+
+
+#: The B3-spline scaling filter of the starlet (isotropic undecimated) wavelet transform.
+_B3 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
+
+
+def _starlet(y: np.ndarray, levels: int) -> tuple[list[np.ndarray], np.ndarray]:
+    """The starlet transform (the a trous algorithm with the B3 spline; Starck, Fadili and
+    Murtagh 2007): details w_1..w_J and the smooth c_J, with y = c_J + sum_j w_j exactly.
+    Level j smooths with holes of 2^(j-1) samples; the ends are mirrored."""
+    c = np.asarray(y, dtype=float)
+    n = len(c)
+    details = []
+    for j in range(levels):
+        step = 2**j
+        pad = 2 * step
+        cp = np.pad(c, pad, mode="symmetric" if pad <= n else "edge")
+        smooth = sum(h * cp[pad + (k - 2) * step: pad + (k - 2) * step + n] for k, h in enumerate(_B3))
+        details.append(c - smooth)
+        c = smooth
+    return details, c
+
+
+@functools.lru_cache(maxsize=None)
+def _starlet_noise_gains(levels: int) -> tuple[float, ...]:
+    """Standard deviation of each level's detail coefficients for unit white noise (the l2 norm
+    of the level's impulse response)."""
+    impulse = np.zeros(8 * 2**levels + 1)
+    impulse[len(impulse) // 2] = 1.0
+    details, _ = _starlet(impulse, levels)
+    return tuple(float(np.sqrt(np.sum(w**2))) for w in details)
+
+
+def _normal_tail_quantile(p: float) -> float:
+    """k with P(Z > k) = p for a standard normal Z (bisection on erfc; 0 < p < 0.5)."""
+    lo, hi = 0.0, 40.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if 0.5 * math.erfc(mid / math.sqrt(2.0)) > p else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def wavelet_denoise(y: np.ndarray, sigma: float | None = None, false_alarm: float = 0.01) -> np.ndarray:
+    """``y`` with its white noise removed by hard thresholding of the starlet transform.
+
+    Each detail coefficient smaller than k sigma_j is dropped and the rest are kept whole
+    (Donoho and Johnstone 1994; sigma_j the level's noise). k is the Bonferroni bound at which
+    white noise leaves any of the N J coefficients (N samples, J levels) with probability
+    ``false_alarm``: k = Phi^-1(1 - false_alarm / (2 N J)), 5.0 for 1 600 samples (the
+    universal threshold sqrt(2 ln(N J)), 4.4 there, left a spike of 1.3 sigma on 10 of 100
+    noise records). What is left of noise alone is flat but for the coarsest level's average
+    over about 2^J samples (J = log2(N / 2), so the test's length); a change that stands out of
+    the noise (a step, a sag, a slow ripple) is kept at the scales where it does. ``sigma``
+    (y's units) defaults to :func:`noise_level`. Fewer than 8 samples are returned as they are.
+
+    A measured model input wants this rather than a moving average where the model rectifies
+    the input's noise: a chamber held against the supply through a small opening fills to
+    a p_s and the path is closed above it, so it follows the noise's peaks and never its
+    troughs (:func:`kneeid.batch.inputs_from_test`)."""
+    y = np.asarray(y, dtype=float)
+    n = len(y)
+    if n < 8:
+        return y.copy()
+    sigma = noise_level(y) if sigma is None else float(sigma)
+    levels = int(np.log2(n / 2))
+    details, out = _starlet(y, levels)
+    k = _normal_tail_quantile(false_alarm / (2.0 * n * levels))
+    for w, gain in zip(details, _starlet_noise_gains(levels)):
+        out = out + np.where(np.abs(w) > k * gain * sigma, w, 0.0)
+    return out
 
 
 def cyclic_average(t: np.ndarray, y: np.ndarray, period: float, skip: int = 0) -> tuple[np.ndarray, np.ndarray, int]:

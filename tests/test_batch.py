@@ -151,3 +151,37 @@ def test_whole_loops_are_compiled_whole_and_simulate_as_the_kernel_sequence(tmp_
     a, b = np.load(whole), np.load(kernels)
     assert np.ptp(a[2]) > 0.02  # the rod moved
     assert np.max(np.abs(a[:2] - b[:2])) < 30.0 and np.max(np.abs(a[2] - b[2])) < 5e-6
+
+
+def test_the_supply_is_fed_denoised_and_windows_cut_from_the_whole_test_estimate(rng):
+    # The model's chambers rectify the supply's noise (a path closed above r = a fills on the
+    # peaks only), so the model is fed the supply denoised over the whole test, and a window
+    # is cut from that estimate rather than estimated on its own second of samples.
+    import jax
+    import numpy as np
+
+    from kneeid.batch import SUPPLY_ESTIMATED, inputs_from_test, supply_estimate
+    from kneeid.fit import _window_tests
+    from kneeid.recording import Test
+    from kneeid.signals import wavelet_denoise
+
+    jax.config.update("jax_enable_x64", True)
+    fs, n, sigma = 200.0, 1600, 200.0
+    t = np.arange(n) / fs
+    u = np.where(t < 4.0, 7.0, 3.0)
+    ps = 7e5 + sigma * rng.standard_normal(n)
+    test = Test("f", {"kind": "friction", "configuration": "cylinder_free", "sample_rate_hz": fs,
+                      "control_rate_hz": 100.0},
+                {"t": t, "u": u, "p_supply": ps, "p_A": np.full(n, 4e5), "p_B": np.full(n, 4e5),
+                 "x": np.where(t < 4.0, 0.08, -0.08)})
+    fed = np.asarray(inputs_from_test(test).p_supply)
+    assert np.ptp(fed) < 0.3 * sigma                       # measured: 0.07 sigma
+    assert abs(np.mean(fed) - 7e5) < 3 * sigma / np.sqrt(n)
+    np.testing.assert_array_equal(fed, wavelet_denoise(ps))
+    windows = _window_tests(test, 1.0, 1e-3)
+    assert len(windows) >= 2 and all(w.attrs[SUPPLY_ESTIMATED] for w in windows)
+    for w in windows:
+        k = np.searchsorted(t, w.data["t"][0])
+        np.testing.assert_array_equal(np.asarray(inputs_from_test(w).p_supply), fed[k:k + len(w)])
+    assert np.array_equal(test.data["p_supply"], ps) and SUPPLY_ESTIMATED not in test.attrs  # input kept
+    assert supply_estimate(Test("v", {"configuration": "vessel"}, {"t": t})) is None

@@ -84,3 +84,37 @@ def test_first_cycles_cuts_multi_cycle_tests_to_whole_cycles_covering_5_s(tmp_pa
     assert len(read_cycles(path, 1, log=lines.append).tests["slow"]) == 1000
     assert len(lines) == 1 and "2 multi-cycle tests" in lines[0]
     assert len(read_cycles(path, 0, log=lines.append).tests["slow"]) == 11000 and len(lines) == 1
+
+
+def test_wavelet_denoise_leaves_noise_flat_and_keeps_what_stands_out(rng):
+    from kneeid.signals import wavelet_denoise
+
+    sigma, n = 200.0, 1600
+    t = np.arange(n) / 200.0
+    flat = 7e5 + sigma * rng.standard_normal(n)
+    est = wavelet_denoise(flat)
+    # Noise alone: flat but for the coarsest level's average (over ~N/2 samples) ...
+    assert np.ptp(est) < 0.25 * sigma
+    assert abs(np.mean(est) - 7e5) < 3 * sigma / np.sqrt(n)
+    # ... where a moving average over 3 samples keeps peaks of about +-2 sigma / sqrt(3).
+    assert np.ptp(moving_average(flat, 3)) > 3 * sigma
+    # A 2-sigma step of 0.5 s (a sag) and a slow 1.5 kPa ripple stand out and are kept.
+    sag = np.where((t > 2.0) & (t < 2.5), -2 * sigma, 0.0)
+    ripple = 1.5e3 * np.sin(2 * np.pi * 0.13 * t + 1.0)
+    for truth in (7e5 + sag, 7e5 + ripple):
+        est = wavelet_denoise(truth + sigma * rng.standard_normal(n))
+        assert np.sqrt(np.mean((est - truth) ** 2)) < 0.3 * sigma
+    est = wavelet_denoise(7e5 + sag + sigma * rng.standard_normal(n))
+    assert np.mean(est[(t > 2.1) & (t < 2.4)]) - 7e5 == pytest.approx(-2 * sigma, abs=0.3 * sigma)
+    # Exact reconstruction when nothing is below the threshold (sigma = 0), and idempotent.
+    np.testing.assert_allclose(wavelet_denoise(flat, sigma=0.0), flat, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(wavelet_denoise(est), est, rtol=0, atol=0.05 * sigma)
+
+
+def test_normal_tail_quantile_matches_scipy():
+    from scipy.stats import norm
+
+    from kneeid.signals import _normal_tail_quantile
+
+    for p in (0.025, 1e-3, 3e-7, 1e-12):
+        assert _normal_tail_quantile(p) == pytest.approx(norm.isf(p), rel=1e-12)

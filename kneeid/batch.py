@@ -57,8 +57,8 @@ def supply_estimate(test: Test) -> np.ndarray | None:
     supply and 200 Pa of sensor noise, recorded at 200 Hz and averaged over one control
     period (3 samples) as before, the friction tests' resting chambers sat up to 247 Pa
     above the same model fed the constant (worst 0.5 s mean), and x was 4.4 um off (median
-    MAE); denoised, 13 Pa and 0.1 um. Real changes of the supply (a regulator's ripple, a sag under the valve's
-    draw) stand out of the noise and are kept."""
+    MAE); denoised, 13 Pa and 0.1 um. Real changes of the supply (a regulator's ripple, a sag
+    under the valve's draw) stand out of the noise and are kept where they do."""
     d = test.data
     if "p_supply" not in d:
         return None

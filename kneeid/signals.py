@@ -5,7 +5,6 @@ Plain NumPy: these prepare data, they are not differentiated through."""
 
 import dataclasses
 import functools
-
 import math
 
 import numpy as np

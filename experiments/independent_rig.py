@@ -50,7 +50,12 @@ table corners were rounded over +-5 mV about each node, and the protocols' comma
 nodes: the cracking ratio read there was off (0.21009 for 0.21 at 5.4 V), a small-opening
 vessel settled 213 Pa from this rig's, and this rig's clean 200 Hz recording was diagnosed as
 a valve null offset. Since session 50 ``kneeid.valve.interp_c1`` bends the corners beside the
-node, through its value (that vessel: 1.4 Pa MAE from this rig's, was 169).
+node, through its value (that vessel: 1.4 Pa MAE from this rig's, was 169). Its clean 200 Hz
+recording was then diagnosed as a piston leakage: kneeid fed the valve the recorded supply
+averaged over 3 samples, and a chamber at rest against the supply rectified that noise (it
+fills to a p_s on the peaks and the path is closed above). Since session 51 the model is fed
+the supply denoised (``kneeid.batch.supply_estimate``), and that recording is diagnosed
+``none`` (2 402 s; nominal loss 2 318.4, was 2 415.0).
 """
 
 import argparse
